@@ -1,0 +1,1 @@
+"""The reconstruction experiment and the built-in synthetic survey."""

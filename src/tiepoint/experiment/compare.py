@@ -1,0 +1,362 @@
+"""The experiment: does an enhancement help Structure-from-Motion?
+
+The same images are reconstructed, with identical options and seeds, as
+they are, after each chosen enhancement, and with a lowered SIFT peak
+threshold (the control any honest claim must beat: a short sweep whose best
+member is the control), optionally beside a reference set such as
+normal-light twins.  Enhanced variants take their point colours from the
+original images (OpenDroneMap issue 1301): geometry from the enhanced set,
+colour from the camera.
+
+Each measure is the paper's: images, keypoints per image, verified matches,
+number of models, and for the largest model registered images, 3D points,
+observations (tie points), mean track length and mean reprojection error;
+with a reference model, camera position and rotation errors after a
+similarity alignment.  With ``repeats`` > 1 the mapping runs with seeds
+``seed .. seed + repeats - 1`` and the figures are means with a ``spread``
+(standard deviation).
+"""
+
+from __future__ import annotations
+
+import math
+import platform
+import shutil
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import pycolmap
+
+from .. import __version__
+from ..batch import map_images
+from ..io.images import list_images, write_atomic
+from ..methods import METHODS, resolve, run
+from ..sfm import reconstruct as R
+from ..sfm.workspace import Variant, Workspace, fingerprint, write_json
+from .results import tables_markdown
+
+DEFAULT_SWEEP = (0.004, 0.002, 0.001)
+MEASURES = ("images", "keypoints", "matches", "models", "registered", "points3D", "observations",
+            "track_length", "reprojection_error")
+
+
+class ExperimentError(Exception):
+    pass
+
+
+@dataclass
+class ExperimentOptions:
+    methods: list[str] = field(default_factory=lambda: ["clahe", "proposed"])
+    pipelines: dict[str, str] = field(default_factory=dict)
+    thresholds: list[float] = field(default_factory=lambda: list(DEFAULT_SWEEP))
+    reference_images: Path | None = None
+    reference_model: Path | None = None
+    repeats: int = 1
+    colours: str = "original"
+    jpeg_quality: int = 95
+    sfm: R.SfmOptions = field(default_factory=R.SfmOptions)
+
+    def __post_init__(self) -> None:
+        if self.repeats < 1:
+            raise ValueError("repeats must be at least 1")
+        if self.colours not in ("original", "enhanced"):
+            raise ValueError("colours must be 'original' or 'enhanced'")
+        for m in self.methods:
+            if m not in METHODS:
+                raise ValueError(f"unknown method {m!r} (known: {', '.join(METHODS)}); "
+                                 "give a pipeline as NAME=PIPELINE instead")
+        for name, text in self.pipelines.items():
+            resolve(text)  # parse now: a typo fails before hours of work
+            if name in METHODS or name in ("original", "reference") or name.startswith("sift-"):
+                raise ValueError(f"pipeline name {name!r} is taken")
+
+    def todict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["sfm"] = self.sfm.todict()
+        return d
+
+
+@dataclass
+class VariantSpec:
+    name: str
+    kind: str  # original | enhanced | sweep | reference
+    source: Path
+    pipeline: str = ""
+    peak_threshold: float = R.COLMAP_PEAK_THRESHOLD
+
+
+def plan_variants(images: Path, opts: ExperimentOptions) -> list[VariantSpec]:
+    base = opts.sfm.peak_threshold
+    out = [VariantSpec("original", "original", images, peak_threshold=base)]
+    for m in opts.methods:
+        out.append(VariantSpec(m, "enhanced", images, str(resolve(m)), base))
+    for name, text in opts.pipelines.items():
+        out.append(VariantSpec(name, "enhanced", images, str(resolve(text)), base))
+    for t in opts.thresholds:
+        out.append(VariantSpec(f"sift-{t:g}", "sweep", images, peak_threshold=float(t)))
+    if opts.reference_images:
+        out.append(VariantSpec("reference", "reference", Path(opts.reference_images), peak_threshold=base))
+    return out
+
+
+def _listing(folder: Path) -> list[tuple[str, int, int]]:
+    return [(str(p.relative_to(folder)), p.stat().st_size, p.stat().st_mtime_ns) for p in list_images(folder)]
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+class Experiment:
+    def __init__(self, images: str | Path, workspace: str | Path, opts: ExperimentOptions,
+                 log: Callable[[str], None] = _log):
+        self.images = Path(images)
+        self.ws = Workspace(workspace)
+        self.opts = opts
+        self.log = log
+        if not self.images.is_dir():
+            raise ExperimentError(f"{self.images}: not a folder of images")
+        self.names = [str(p.relative_to(self.images)) for p in list_images(self.images)]
+        if len(self.names) < 2:
+            raise ExperimentError(f"{self.images}: needs at least two images, found {len(self.names)}")
+        self.reference = None
+        if opts.reference_model:
+            try:
+                self.reference = pycolmap.Reconstruction(Path(opts.reference_model))
+            except Exception as e:
+                raise ExperimentError(f"{opts.reference_model}: not a COLMAP model ({e})") from None
+
+    # ------------------------------------------------------------- stages
+
+    def _enhance(self, v: Variant, spec: VariantSpec) -> tuple[Path, float]:
+        key = fingerprint(["enhance", __version__, spec.pipeline, self.opts.jpeg_quality, _listing(self.images)])
+        if v.done("enhance", key) and v.images.is_dir():
+            return v.images, 0.0
+        t = time.perf_counter()
+        if v.images.exists():
+            shutil.rmtree(v.images)
+        pipeline = resolve(spec.pipeline)
+        pairs = [(self.images / n, v.images / n) for n in self.names]
+        result = map_images(pairs, lambda a: run(a, pipeline), self.opts.jpeg_quality, log=sys.stderr)
+        if result.failed:
+            raise ExperimentError(f"{spec.name}: {len(result.failed)} images failed to enhance; "
+                                  f"first: {result.failed[0][1]}")
+        dt = time.perf_counter() - t
+        v.record("enhance", key, seconds=dt, pipeline=spec.pipeline)
+        return v.images, dt
+
+    def _sfm(self, spec: VariantSpec) -> R.SfmOptions:
+        d = self.opts.sfm.todict()
+        d["peak_threshold"] = spec.peak_threshold
+        return R.SfmOptions(**d)
+
+    def run_variant(self, spec: VariantSpec) -> dict[str, Any]:
+        v = self.ws.variant(spec.name)
+        v.root.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        seconds: dict[str, float] = {"enhance": 0.0, "extract": 0.0, "match": 0.0, "map": 0.0}
+        image_dir = spec.source
+        names = self.names if spec.kind != "reference" else [str(p.relative_to(spec.source))
+                                                             for p in list_images(spec.source)]
+        if spec.kind == "enhanced":
+            image_dir, seconds["enhance"] = self._enhance(v, spec)
+        sfm = self._sfm(spec)
+        sd = sfm.todict()
+        ext_key = fingerprint(["extract", pycolmap.__version__, str(image_dir), _listing(image_dir),
+                               {k: sd[k] for k in ("camera_model", "single_camera", "camera_params",
+                                                   "max_image_size", "max_features", "peak_threshold", "seed")}])
+        rec = v.done("extract", ext_key)
+        if not rec or not v.database.exists():
+            v.forget("extract", "match")
+            v.database.unlink(missing_ok=True)
+            _, dt = R.timed(R.extract, v.database, image_dir, names, sfm)
+            rec = v.record("extract", ext_key, seconds=dt)
+            seconds["extract"] = dt
+            self.log(f"  {spec.name}: features extracted in {dt:.1f} s")
+        matcher = R.choose_matcher(names, R.has_gps(v.database), sfm.matcher)
+        match_key = fingerprint(["match", ext_key, matcher, sd["sequential_overlap"]])
+        if not v.done("match", match_key):
+            db = pycolmap.Database.open(v.database)
+            db.clear_matches()
+            db.clear_two_view_geometries()
+            db.close()
+            _, dt = R.timed(R.match, v.database, matcher, sfm)
+            v.record("match", match_key, seconds=dt, matcher=matcher)
+            seconds["match"] = dt
+            self.log(f"  {spec.name}: {matcher} matching in {dt:.1f} s")
+        feats = R.feature_stats(v.database)
+        repeats = []
+        for i in range(self.opts.repeats):
+            seed = sd["seed"] + i
+            map_key = fingerprint(["map", match_key, seed, sd["min_model_size"], self.opts.colours,
+                                   str(self.images) if spec.kind == "enhanced" else ""])
+            out = v.sparse(seed)
+            done = v.done(f"map-{seed}", map_key)
+            if done and out.is_dir():
+                models = R.load_models(out)
+            else:
+                models, dt = R.timed(R.map_images, v.database, image_dir, out, sfm, seed)
+                seconds["map"] += dt
+                if spec.kind == "enhanced" and self.opts.colours == "original":
+                    for i_m, m in enumerate(models):
+                        m.extract_colors_for_all_images(str(self.images))
+                        m.write(out / str(i_m))
+                if models:
+                    R.export_ply(models[0], v.ply(seed))
+                done = v.record(f"map-{seed}", map_key, seconds=dt)
+                self.log(f"  {spec.name}: seed {seed}: {len(models)} model(s), "
+                         f"{models[0].num_reg_images() if models else 0}/{len(names)} registered, "
+                         f"{models[0].num_points3D() if models else 0} points, {dt:.1f} s")
+            stats = R.model_stats(models, names)
+            stats["seed"] = seed
+            stats["map_seconds"] = done.get("seconds", 0.0)
+            if self.reference is not None and models:
+                stats["pose"] = R.pose_errors(models[0], self.reference)
+            repeats.append(stats)
+        stage = v.stages()
+        colmap_s = stage["extract"]["seconds"] + stage["match"]["seconds"] + sum(r["map_seconds"] for r in repeats)
+        out = {
+            "name": spec.name, "kind": spec.kind, "pipeline": spec.pipeline, "peak_threshold": spec.peak_threshold,
+            "images": feats.images, "keypoints": feats.keypoints, "matches": feats.matches,
+            "verified_pairs": feats.verified_pairs, "matcher": stage["match"].get("matcher"),
+        }
+        out.update(_aggregate(repeats))
+        out["unregistered"] = repeats[0]["unregistered"]
+        out["per_model"] = repeats[0]["per_model"]
+        out["repeats"] = repeats
+        out["cameras"] = feats.cameras
+        out["keypoints_per_image"] = feats.keypoints_per_image
+        out["colmap_seconds"] = colmap_s
+        out["enhance_seconds"] = stage.get("enhance", {}).get("seconds", 0.0)
+        out["seconds"] = colmap_s + out["enhance_seconds"]
+        out["run_seconds"] = time.perf_counter() - t0
+        out["paths"] = {"images": str(image_dir), "database": str(v.database),
+                        "models": [str(v.sparse(r["seed"])) for r in repeats],
+                        "ply": [str(v.ply(r["seed"])) for r in repeats if v.ply(r["seed"]).exists()]}
+        return out
+
+    # -------------------------------------------------------------- whole
+
+    def run(self, command: str = "") -> dict[str, Any]:
+        t0 = time.perf_counter()
+        specs = plan_variants(self.images, self.opts)
+        self.ws.root.mkdir(parents=True, exist_ok=True)
+        write_json(self.ws.experiment, {"images": str(self.images), "options": self.opts.todict(),
+                                        "command": command, "versions": versions()})
+        results = []
+        for spec in specs:
+            self.log(f"[{spec.name}] {spec.kind}" + (f": {spec.pipeline}" if spec.pipeline else
+                                                      f", SIFT peak threshold {spec.peak_threshold:g}"))
+            results.append(self.run_variant(spec))
+        check_cameras(results)
+        control = pick_control(results)
+        total = time.perf_counter() - t0
+        colmap = sum(r["colmap_seconds"] for r in results)
+        enhance = sum(r["enhance_seconds"] for r in results)
+        doc = {
+            "tiepoint": __version__, "versions": versions(), "images": str(self.images), "command": command,
+            "options": self.opts.todict(), "control": control, "variants": results,
+            "summary": summarise(results, control),
+            "timing": {"total_seconds": total, "colmap_seconds": colmap, "enhance_seconds": enhance,
+                       "other_seconds": max(total - colmap - enhance, 0.0),
+                       "overhead_fraction": max(total - colmap, 0.0) / total if total else 0.0},
+        }
+        write_json(self.ws.results, doc)
+        write_atomic(self.ws.tables, tables_markdown(doc).encode())
+        return doc
+
+
+def versions() -> dict[str, str]:
+    import cv2
+
+    return {"tiepoint": __version__, "pycolmap": pycolmap.__version__, "opencv": cv2.__version__,
+            "numpy": np.__version__, "python": platform.python_version(), "platform": platform.platform()}
+
+
+def _aggregate(repeats: list[dict[str, Any]]) -> dict[str, Any]:
+    keys = ("models", "registered", "points3D", "observations", "track_length", "reprojection_error")
+    out: dict[str, Any] = {}
+    spread: dict[str, float] = {}
+    for k in keys:
+        vals = np.array([r[k] for r in repeats], dtype=np.float64)
+        finite = vals[np.isfinite(vals)]
+        out[k] = float(finite.mean()) if finite.size else math.nan
+        spread[k] = float(finite.std()) if finite.size else math.nan
+        if k in ("models", "registered", "points3D", "observations") and len(repeats) == 1:
+            out[k] = int(vals[0])
+    poses = [r.get("pose") for r in repeats if r.get("pose")]
+    if poses:
+        out["pose"] = {k: float(np.mean([p[k] for p in poses])) for k in poses[0]}
+        spread["position_median"] = float(np.std([p["position_median"] for p in poses]))
+    out["spread"] = spread
+    return out
+
+
+def check_cameras(results: list[dict[str, Any]]) -> None:
+    """The camera COLMAP infers (model, size, focal prior) must be the same
+    for the originals and every variant made from them: otherwise EXIF was
+    lost and the comparison would be unfair.  Fails loudly."""
+    base = next(r for r in results if r["kind"] == "original")
+    key = [(c["model"], c["width"], c["height"], round(c["params"][0], 6), c["prior_focal_length"])
+           for c in base["cameras"]]
+    for r in results:
+        if r["kind"] in ("enhanced", "sweep"):
+            k = [(c["model"], c["width"], c["height"], round(c["params"][0], 6), c["prior_focal_length"])
+                 for c in r["cameras"]]
+            if k != key:
+                raise ExperimentError(f"variant {r['name']}: COLMAP inferred cameras {k} from its images, "
+                                      f"but {key} from the originals (metadata lost?)")
+
+
+def _rank(r: dict[str, Any]) -> tuple:
+    return (r["registered"], r["points3D"], -r["models"])
+
+
+def pick_control(results: list[dict[str, Any]]) -> str | None:
+    """The best member of the threshold sweep (most registered images, then
+    most points, then fewest models) becomes the control."""
+    sweep = [r for r in results if r["kind"] == "sweep"]
+    if not sweep:
+        return None
+    best = max(sweep, key=_rank)
+    best["kind"] = "control"
+    return best["name"]
+
+
+def summarise(results: list[dict[str, Any]], control: str | None) -> dict[str, Any]:
+    """Which variant won each measure (references excluded), and a plain
+    sentence on whether the enhancements beat the threshold control."""
+    cands = [r for r in results if r["kind"] != "reference"]
+    wins = {}
+    for k, better in (("registered", max), ("points3D", max), ("observations", max),
+                      ("track_length", max), ("reprojection_error", min)):
+        vals = [r for r in cands if isinstance(r[k], (int, float)) and math.isfinite(r[k]) and r["registered"] > 0]
+        if vals:
+            top = better(r[k] for r in vals)
+            wins[k] = [r["name"] for r in vals if r[k] == top]
+    posed = [r for r in cands if r.get("pose")]
+    if posed:
+        top = min(r["pose"]["position_median"] for r in posed)
+        wins["position_error"] = [r["name"] for r in posed if r["pose"]["position_median"] == top]
+    lines = []
+    orig = next(r for r in results if r["kind"] == "original")
+    enh = [r for r in results if r["kind"] == "enhanced"]
+    ctrl = next((r for r in results if r["name"] == control), None)
+    if enh:
+        best = max(enh, key=_rank)
+        lines.append(f"Best enhancement: {best['name']} registers {best['registered']} of {best['images']} images "
+                     f"with {best['points3D']} points, against {orig['registered']} with {orig['points3D']} "
+                     f"for the original images.")
+        if ctrl is not None:
+            if _rank(ctrl) >= _rank(best):
+                lines.append(f"The threshold control ({ctrl['name']}: the original images with a lower SIFT "
+                             f"threshold) did as well or better: {ctrl['registered']} images, {ctrl['points3D']} "
+                             f"points. On this set the enhancement does not earn its keep.")
+            else:
+                lines.append(f"The threshold control ({ctrl['name']}) registers {ctrl['registered']} images with "
+                             f"{ctrl['points3D']} points: the enhancement beats it.")
+    return {"winners": wins, "text": " ".join(lines)}

@@ -1,0 +1,81 @@
+"""Markdown tables of an experiment, in the layout of the first paper's
+Table 4 (measures as rows, original against enhanced as columns) and the
+second paper's Tables 2 and 3 (models and what each holds)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+ROWS = (
+    ("images", "Images", "{:.0f}"),
+    ("keypoints", "Keypoints per image", "{:.0f}"),
+    ("matches", "Verified matches", "{:.0f}"),
+    ("models", "Separate models", "{:.0f}"),
+    ("registered", "Registered images (largest model)", "{:.0f}"),
+    ("points3D", "3D points", "{:.0f}"),
+    ("observations", "Tie points (observations)", "{:.0f}"),
+    ("track_length", "Mean track length", "{:.2f}"),
+    ("reprojection_error", "Mean reprojection error (px)", "{:.3f}"),
+)
+
+
+def _fmt(value: Any, fmt: str, spread: float | None = None) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "n/a"
+    s = fmt.format(value)
+    if spread:
+        s += " ± " + fmt.format(spread)
+    return s
+
+
+def _label(r: dict[str, Any], control: str | None) -> str:
+    tag = {"original": "original", "enhanced": "enhanced", "control": "control", "sweep": "sweep",
+           "reference": "reference"}[r["kind"]]
+    return f"{r['name']} ({tag})"
+
+
+def tables_markdown(doc: dict[str, Any]) -> str:
+    vs = doc["variants"]
+    control = doc.get("control")
+    head = "| Measure | " + " | ".join(_label(r, control) for r in vs) + " |"
+    sep = "|---|" + "---:|" * len(vs)
+    lines = ["# Reconstruction results", "", f"Images: `{doc['images']}`", "",
+             "## Table 4 layout (first paper)", "", head, sep]
+    for key, label, fmt in ROWS:
+        cells = [_fmt(r.get(key), fmt, r.get("spread", {}).get(key) if len(r.get("repeats", [])) > 1 else None)
+                 for r in vs]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    if any(r.get("pose") for r in vs):
+        unit = "% of camera spread"
+        lines.append(f"| Camera position error, median ({unit}) | "
+                     + " | ".join(_fmt(r["pose"]["position_median_pct"], "{:.2f}") if r.get("pose") else "n/a"
+                                  for r in vs) + " |")
+        lines.append("| Camera rotation error, median (deg) | "
+                     + " | ".join(_fmt(r["pose"]["rotation_median_deg"], "{:.3f}") if r.get("pose") else "n/a"
+                                  for r in vs) + " |")
+    lines.append("| SIFT peak threshold | " + " | ".join(f"{r['peak_threshold']:.5g}" for r in vs) + " |")
+    lines.append("| COLMAP time (s) | " + " | ".join(f"{r['colmap_seconds']:.1f}" for r in vs) + " |")
+    lines += ["", "## Models (second paper, Tables 2 and 3)", "",
+              "| Variant | Model | Registered images | 3D points | Tie points | Reprojection error (px) |",
+              "|---|---:|---:|---:|---:|---:|"]
+    for r in vs:
+        if not r["per_model"]:
+            lines.append(f"| {r['name']} | none | 0 | 0 | 0 | n/a |")
+        for i, m in enumerate(r["per_model"]):
+            lines.append(f"| {r['name']} | {i} | {m['registered']} | {m['points3D']} | {m['observations']} | "
+                         f"{_fmt(m['reprojection_error'], '{:.3f}')} |")
+    lines += ["", "## Summary", "", doc["summary"]["text"] or "No enhancement was run.", ""]
+    for k, names in doc["summary"]["winners"].items():
+        lines.append(f"- best {k.replace('_', ' ')}: {', '.join(names)}")
+    unreg = [(r["name"], r["unregistered"]) for r in vs if r["unregistered"]]
+    if unreg:
+        lines += ["", "## Images the largest model did not register", ""]
+        for name, files in unreg:
+            lines.append(f"- {name}: {', '.join(files)}")
+    t = doc["timing"]
+    lines += ["", "## Where the time went", "",
+              f"Total {t['total_seconds']:.1f} s: COLMAP {t['colmap_seconds']:.1f} s, enhancement "
+              f"{t['enhance_seconds']:.1f} s, everything else {t['other_seconds']:.1f} s "
+              f"(Tiepoint's share {100 * t['overhead_fraction']:.1f} %).", ""]
+    return "\n".join(lines)

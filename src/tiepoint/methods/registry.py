@@ -1,0 +1,187 @@
+"""One registry: the steps and the named methods built from them.
+
+The command line, the experiment and the report list methods from here and
+nowhere else.  A named method is a pipeline of steps (see ``pipeline.py``),
+so ``tiepoint methods`` shows what each one really runs.
+"""
+
+from __future__ import annotations
+
+import inspect
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from . import steps as S
+
+LUMA = "luma"
+COLOUR = "rgb"
+
+
+@dataclass(frozen=True)
+class Param:
+    name: str
+    default: Any
+    kind: type
+    help: str = ""
+    choices: tuple[str, ...] = ()
+
+    def parse(self, value: Any) -> Any:
+        """Convert a value (often a string from a pipeline or the command
+        line) to this parameter's type, with a clear error."""
+        if value is None:
+            return None
+        try:
+            if self.kind is bool:
+                if isinstance(value, str):
+                    low = value.strip().lower()
+                    if low in ("1", "true", "yes", "on"):
+                        return True
+                    if low in ("0", "false", "no", "off"):
+                        return False
+                    raise ValueError
+                return bool(value)
+            out = self.kind(value)
+        except (TypeError, ValueError):
+            raise ValueError(f"parameter {self.name!r} expects {self.kind.__name__}, got {value!r}") from None
+        if self.choices and out not in self.choices:
+            raise ValueError(f"parameter {self.name!r} must be one of {', '.join(self.choices)}, got {out!r}")
+        return out
+
+
+@dataclass(frozen=True)
+class Step:
+    """A named step: a pure function, the plane it works on, its parameters.
+
+    ``domain`` is ``"luma"`` (Y of YIQ in, Y out; I and Q kept) or ``"rgb"``
+    (the whole colour image).  Steps with an ``on`` parameter choose.
+    """
+
+    name: str
+    func: Callable
+    domain: str
+    params: tuple[Param, ...]
+    summary: str
+    reference: str = ""
+    #: groups of parameters that spell the same thing: setting one clears the rest
+    exclusive: tuple[tuple[str, ...], ...] = ()
+
+    def param(self, name: str) -> Param:
+        for p in self.params:
+            if p.name == name:
+                return p
+        known = ", ".join(p.name for p in self.params) or "none"
+        raise ValueError(f"step {self.name!r} has no parameter {name!r} (it takes: {known})")
+
+    def domain_for(self, values: dict[str, Any]) -> str:
+        return values.get("on", self.domain) if any(p.name == "on" for p in self.params) else self.domain
+
+    def call(self, plane, values: dict[str, Any]):
+        kwargs = {k: v for k, v in values.items() if k != "on"}
+        return self.func(plane, **kwargs)
+
+
+def _params(func: Callable, helps: dict[str, str], kinds: dict[str, type] | None = None,
+            choices: dict[str, tuple[str, ...]] | None = None) -> tuple[Param, ...]:
+    out = []
+    for p in list(inspect.signature(func).parameters.values())[1:]:
+        kind = (kinds or {}).get(p.name) or (type(p.default) if p.default is not None else float)
+        out.append(Param(p.name, p.default, kind, helps.get(p.name, ""), (choices or {}).get(p.name, ())))
+    return tuple(out)
+
+
+_ON = Param("on", COLOUR, str, "apply to 'rgb' (all channels) or 'luma' (Y only)", (COLOUR, LUMA))
+_ON_LUMA = Param("on", LUMA, str, "apply to 'luma' (Y only) or 'rgb' (each channel)", (LUMA, COLOUR))
+
+STEPS: dict[str, Step] = {}
+
+
+def _register(step: Step) -> None:
+    STEPS[step.name] = step
+
+
+_register(Step("sigmoid", S.sigmoid, LUMA, _params(S.sigmoid, {
+    "form": "'printed' (Eq. 2 as printed) or 'logit'",
+    "k": "exponent of the logit form (0.5 inverse S, 2 true S)"}, choices={"form": ("printed", "logit")}),
+    "sigmoid normalisation of Y", "first paper, Eq. 2"))
+_register(Step("clahe", S.clahe, LUMA, _params(S.clahe, {
+    "clip": "OpenCV clipLimit: multiple of the mean bin height (default 4)",
+    "tiles": "tiles along each side (MATLAB NumTiles, OpenCV tileGridSize)",
+    "tile_px": "tile side in pixels instead of a count (0: use tiles)",
+    "clip_matlab": "MATLAB/adapthisteq ClipLimit (0-1): clip = 1 + 255 x value",
+    "clip_skimage": "scikit-image clip_limit: clip = 256 x value",
+    "stretch": "final linear min-max stretch (second paper)"},
+    kinds={"clip": float, "clip_matlab": float, "clip_skimage": float, "tiles": int, "tile_px": int}),
+    "contrast-limited adaptive histogram equalisation of Y", "Zuiderveld 1994",
+    (("clip", "clip_matlab", "clip_skimage"),)))
+_register(Step("he", S.he, LUMA, (), "global histogram equalisation of Y, 256 bins", "algorithms.md 2"))
+_register(Step("stretch", S.linear_stretch, LUMA, _params(S.linear_stretch, {
+    "low": "percentile sent to 0", "high": "percentile sent to 1"}),
+    "linear contrast stretch of Y between two percentiles", "second paper"))
+_register(Step("gamma", S.gamma, LUMA, _params(S.gamma, {"g": "exponent (below 1 brightens)"}) + (_ON_LUMA,),
+               "power law x^g", ""))
+_register(Step("autocontrast", S.autocontrast, COLOUR, _params(S.autocontrast, {
+    "low": "lower percent point per channel", "high": "upper percent point per channel"}),
+    "one affine stretch for all channels from per-channel percentiles", "AMCE stage 2 (Lal et al. 2015)"))
+_register(Step("bilateral", S.bilateral, COLOUR, _params(S.bilateral, {
+    "sigma_color": "range sigma on [0, 1]", "sigma_space": "spatial sigma in pixels",
+    "diameter": "neighbourhood width in pixels"}, kinds={"diameter": int}) + (_ON,),
+    "edge-preserving bilateral filter", "Tomasi and Manduchi 1998"))
+
+
+@dataclass(frozen=True)
+class Method:
+    """A named method: a pipeline string, plus method-level options."""
+
+    name: str
+    pipeline: str
+    summary: str
+    reference: str
+    options: tuple[Param, ...] = field(default_factory=tuple)
+    build: Callable[..., str] | None = None
+
+    def pipeline_for(self, options: dict[str, Any]) -> str:
+        if self.build is None:
+            return self.pipeline
+        values = {p.name: p.parse(options.get(p.name, p.default)) for p in self.options}
+        return self.build(**values)
+
+
+def _amce(order: str) -> str:
+    first = ["sigmoid", "clahe clip=4 tiles=8"]
+    if order == "clahe-first":
+        first.reverse()
+    return ", ".join(first + ["autocontrast"])
+
+
+METHODS: dict[str, Method] = {
+    m.name: m
+    for m in (
+        Method("he", "he", "histogram equalisation of the luminance", "baseline (first paper)"),
+        Method("clahe", "clahe clip=4 tiles=8", "CLAHE on the luminance, OpenCV clip 4, 8x8 tiles",
+               "Zuiderveld 1994; second paper (add stretch=true for its final stretch)"),
+        Method("amce", _amce("sigmoid-first"), "sigmoid and CLAHE on Y, then auto-contrast",
+               "Lal, Narasimhadhan, Kumar 2015",
+               (Param("order", "sigmoid-first", str, "which of sigmoid and CLAHE runs first",
+                      ("sigmoid-first", "clahe-first")),), _amce),
+        Method("proposed", "sigmoid, clahe clip_matlab=0.01 tiles=8, autocontrast, bilateral",
+               "YIQ, sigmoid of Y, CLAHE of Y, back to RGB, auto-contrast, bilateral filter",
+               "first paper (UAV photogrammetry), section 3"),
+    )
+}
+
+
+def methods() -> list[dict[str, Any]]:
+    """The registry as plain data: every named method and every step, with
+    parameters and defaults (what ``tiepoint methods`` prints)."""
+    out = []
+    for m in METHODS.values():
+        out.append({"name": m.name, "kind": "method", "pipeline": m.pipeline, "summary": m.summary,
+                    "reference": m.reference,
+                    "options": {p.name: {"default": p.default, "help": p.help, "choices": list(p.choices)}
+                                for p in m.options}})
+    for s in STEPS.values():
+        out.append({"name": s.name, "kind": "step", "domain": s.domain, "summary": s.summary,
+                    "reference": s.reference,
+                    "params": {p.name: {"default": p.default, "help": p.help, "choices": list(p.choices)}
+                               for p in s.params}})
+    return out

@@ -1,0 +1,198 @@
+"""The enhancement steps, each a pure function on float32 planes in [0, 1].
+
+Two kinds of step exist.  A *luminance* step maps the Y plane of YIQ (HxW) to
+a new Y plane; the pipeline keeps I and Q untouched around it, as both papers
+do.  A *colour* step maps a whole float32 RGB image (HxWx3), or a grey plane,
+to a new one.  None of them reads files or knows about dtypes: the pipeline
+(``pipeline.py``) converts once on the way in and quantises once on the way
+out.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from .colour import LUMA_WEIGHTS
+
+_HIST_BINS = 65536
+
+
+def _percentiles(plane: np.ndarray, fractions: tuple[float, ...]) -> list[float]:
+    """Values at the given fractions (0-1) of the sorted pixels of a float32
+    plane in [0, 1], from a 65536-bin histogram (no sort; the error is below
+    1.6e-5, a tenth of a 16-bit level)."""
+    hist = cv2.calcHist([plane], [0], None, [_HIST_BINS], [0.0, 1.0 + 1e-6]).ravel()
+    cdf = np.cumsum(hist, dtype=np.float64)
+    total = cdf[-1]
+    out = []
+    for f in fractions:
+        idx = int(np.searchsorted(cdf, f * total, side="left"))
+        idx = min(max(idx, 0), _HIST_BINS - 1)
+        out.append((idx + 0.5) * (1.0 + 1e-6) / _HIST_BINS)
+    return out
+
+
+def _levels8(y: np.ndarray) -> np.ndarray:
+    """A [0, 1] plane as 256 integer levels (uint8), rounding half up."""
+    q = y * np.float32(255.0)
+    q += np.float32(0.5)
+    np.clip(q, 0.0, 255.0, out=q)
+    return q.astype(np.uint8)
+
+
+# ---------------------------------------------------------------- luminance
+
+
+def sigmoid(y: np.ndarray, form: str = "printed", k: float = 0.5) -> np.ndarray:
+    """Sigmoid normalisation of the luminance (first paper, Eq. 2).
+
+    ``form="printed"`` is the equation as printed,
+    ``S(x) = 1 / (1 + sqrt((1 - x)^2 / x)) = sqrt(x) / (sqrt(x) + 1 - x)``:
+    0 -> 0, 1 -> 1, S(0.5) = 0.586, a brightening curve that rises like
+    sqrt(x) in the shadows.  ``form="logit"`` is the other reading,
+    ``S(x) = 1 / (1 + ((1 - x) / x)^k)`` (k = 0.5 an inverse S, k = 2 a true
+    S).  Both are written so that x = 0 never divides by zero.
+    """
+    x = np.clip(y, 0.0, 1.0)
+    if form == "printed":
+        r = np.sqrt(x)
+        return r / (r + (1.0 - x))
+    if form == "logit":
+        if k <= 0:
+            raise ValueError("sigmoid k must be positive")
+        a = np.power(x, np.float32(k))
+        b = np.power(1.0 - x, np.float32(k))
+        return a / (a + b)
+    raise ValueError(f"sigmoid form must be 'printed' or 'logit', not {form!r}")
+
+
+def clahe_clip(clip: float | None = None, clip_matlab: float | None = None,
+               clip_skimage: float | None = None) -> float:
+    """The OpenCV-style clip limit from any of the three spellings.
+
+    ``clip`` is OpenCV's ``clipLimit``: a multiple of the mean bin height
+    (2 to 4 is usual).  ``clip_matlab`` is MATLAB ``adapthisteq``'s
+    ``ClipLimit`` in [0, 1] (0.01 default): clip = 1 + 255 x clip_matlab.
+    ``clip_skimage`` is scikit-image's ``clip_limit``: clip = 256 x clip_skimage
+    (algorithms.md, section 2).  Give at most one.
+    """
+    given = [v is not None for v in (clip, clip_matlab, clip_skimage)]
+    if sum(given) > 1:
+        raise ValueError("give only one of clip, clip_matlab, clip_skimage")
+    if clip_matlab is not None:
+        value = 1.0 + 255.0 * float(clip_matlab)
+    elif clip_skimage is not None:
+        value = 256.0 * float(clip_skimage)
+    else:
+        value = 4.0 if clip is None else float(clip)
+    if not value > 0 or not math.isfinite(value):
+        raise ValueError(f"CLAHE clip limit must be a positive number, got {value}")
+    return value
+
+
+def _tile_grid(shape: tuple[int, int], tiles: int, tile_px: int | None) -> tuple[int, int]:
+    h, w = shape
+    if tile_px:
+        return max(1, math.ceil(w / tile_px)), max(1, math.ceil(h / tile_px))
+    if tiles < 1:
+        raise ValueError("CLAHE tiles must be at least 1")
+    return min(tiles, w), min(tiles, h)
+
+
+def clahe(y: np.ndarray, clip: float | None = None, tiles: int = 8, tile_px: int = 0,
+          clip_matlab: float | None = None, clip_skimage: float | None = None,
+          stretch: bool = False) -> np.ndarray:
+    """Contrast-limited adaptive histogram equalisation (Zuiderveld 1994) of
+    the luminance.
+
+    ``tiles`` x ``tiles`` contextual regions (or square tiles of ``tile_px``
+    pixels), histograms of 256 bins clipped at ``clip`` times the mean bin
+    height with the excess spread evenly, bilinear interpolation between the
+    four nearest tile maps: OpenCV's implementation, on the luminance
+    quantised to 256 levels as in MATLAB ``adapthisteq`` (NBins = 256).  See
+    :func:`clahe_clip` for the three clip spellings (OpenCV's is the default
+    meaning, 4.0 the default value).  ``stretch=True`` adds the second paper's
+    final linear contrast stretch (:func:`linear_stretch`, min to max).
+    """
+    limit = clahe_clip(clip, clip_matlab, clip_skimage)
+    grid = _tile_grid(y.shape, int(tiles), int(tile_px) if tile_px else None)
+    op = cv2.createCLAHE(clipLimit=limit, tileGridSize=grid)
+    out = op.apply(_levels8(y)).astype(np.float32) * np.float32(1.0 / 255.0)
+    if stretch:
+        out = linear_stretch(out)
+    return out
+
+
+def he(y: np.ndarray) -> np.ndarray:
+    """Global histogram equalisation of the luminance, 256 bins
+    (algorithms.md, section 2)."""
+    return cv2.equalizeHist(_levels8(y)).astype(np.float32) * np.float32(1.0 / 255.0)
+
+
+def linear_stretch(y: np.ndarray, low: float = 0.0, high: float = 100.0) -> np.ndarray:
+    """Linear contrast stretch of the luminance: the ``low`` and ``high``
+    percentiles go to 0 and 1 (0 and 100: min to max), clipped.  The second
+    paper's final step after CLAHE."""
+    if not 0.0 <= low < high <= 100.0:
+        raise ValueError("stretch needs 0 <= low < high <= 100")
+    lo, hi = _percentiles(y, (low / 100.0, high / 100.0))
+    if low == 0.0:
+        lo = float(y.min())
+    if high == 100.0:
+        hi = float(y.max())
+    if hi - lo <= 1e-7:
+        return y.copy()
+    out = (y - np.float32(lo)) * np.float32(1.0 / (hi - lo))
+    return np.clip(out, 0.0, 1.0, out=out)
+
+
+def gamma(x: np.ndarray, g: float = 1.0) -> np.ndarray:
+    """Power law ``x ** g`` (g < 1 brightens)."""
+    if g <= 0:
+        raise ValueError("gamma g must be positive")
+    return np.power(np.clip(x, 0.0, 1.0), np.float32(g))
+
+
+# -------------------------------------------------------------------- colour
+
+
+def autocontrast(img: np.ndarray, low: float = 0.8, high: float = 99.2) -> np.ndarray:
+    """Automatic colour contrast stretch (AMCE stage 2; MATLAB ``autocontrast``).
+
+    Per channel, the values at the ``low`` and ``high`` percent points of the
+    sorted pixels (vmin, vmax) are combined with the luminance weights,
+    ``Ymin = Y(vmin_R, vmin_G, vmin_B)`` and ``Ymax`` likewise, and every
+    channel is mapped by the same ``(x - Ymin) / (Ymax - Ymin)``, clipped to
+    [0, 1]: one map for all channels keeps the hue (algorithms.md, section 2).
+    Percentiles come from histograms, not sorts.
+    """
+    if not 0.0 <= low < high <= 100.0:
+        raise ValueError("autocontrast needs 0 <= low < high <= 100")
+    fr = (low / 100.0, high / 100.0)
+    if img.ndim == 2:
+        ymin, ymax = _percentiles(img, fr)
+    else:
+        vals = np.array([_percentiles(np.ascontiguousarray(img[..., c]), fr) for c in range(3)])
+        ymin = float(LUMA_WEIGHTS @ vals[:, 0])
+        ymax = float(LUMA_WEIGHTS @ vals[:, 1])
+    if ymax - ymin <= 1e-7:
+        return img.copy()
+    out = (img - np.float32(ymin)) * np.float32(1.0 / (ymax - ymin))
+    return np.clip(out, 0.0, 1.0, out=out)
+
+
+def bilateral(img: np.ndarray, sigma_color: float = 0.1, sigma_space: float = 1.0,
+              diameter: int = 5) -> np.ndarray:
+    """Bilateral filter (Tomasi and Manduchi 1998), MATLAB ``imbilatfilt``
+    defaults: range sigma 0.1 on [0, 1], spatial sigma 1, 5x5 neighbourhood.
+
+    On a colour image the range distance joins the three channels (OpenCV's
+    L1 colour distance); with ``on=luma`` in a pipeline it filters Y only.
+    """
+    if diameter < 1 or sigma_color <= 0 or sigma_space <= 0:
+        raise ValueError("bilateral needs diameter >= 1 and positive sigmas")
+    return cv2.bilateralFilter(np.ascontiguousarray(img), int(diameter), float(sigma_color),
+                               float(sigma_space), borderType=cv2.BORDER_REFLECT)

@@ -1,0 +1,1 @@
+"""Structure-from-Motion stages on pycolmap (COLMAP 4), CPU."""

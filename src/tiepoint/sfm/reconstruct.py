@@ -1,0 +1,266 @@
+"""The reconstruction stage: feature extraction, matching and incremental
+mapping with pycolmap, and the measures both papers report.
+
+Each call is seeded (``pycolmap.set_random_seed`` and the mapper's own
+``random_seed``), so the same images and options give the same model.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pycolmap
+
+COLMAP_PEAK_THRESHOLD = 0.02 / 3  # COLMAP's SIFT default, 0.00667
+CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "OPENCV_FISHEYE",
+                 "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE", "FULL_OPENCV")
+MATCHERS = ("auto", "exhaustive", "sequential", "spatial")
+
+
+@dataclass
+class SfmOptions:
+    """What a photogrammetrist sets for one reconstruction.
+
+    ``camera_params`` fixes known intrinsics (COLMAP's comma list for the
+    model, for example ``"f,cx,cy,k"`` for SIMPLE_RADIAL); empty lets COLMAP
+    start from EXIF or 1.2 x the longer side.
+    """
+
+    camera_model: str = "SIMPLE_RADIAL"
+    single_camera: bool = True
+    camera_params: str = ""
+    max_image_size: int = 3200
+    max_features: int = 8192
+    peak_threshold: float = COLMAP_PEAK_THRESHOLD
+    matcher: str = "auto"
+    sequential_overlap: int = 10
+    threads: int = -1
+    seed: int = 0
+    min_model_size: int = 3
+
+    def __post_init__(self) -> None:
+        if self.camera_model not in CAMERA_MODELS:
+            raise ValueError(f"camera model {self.camera_model!r} is not one of {', '.join(CAMERA_MODELS)}")
+        if self.matcher not in MATCHERS:
+            raise ValueError(f"matcher {self.matcher!r} is not one of {', '.join(MATCHERS)}")
+        if not self.peak_threshold > 0:
+            raise ValueError("SIFT peak threshold must be positive")
+
+    def todict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def extract(database: Path, image_dir: Path, names: list[str], opts: SfmOptions) -> None:
+    """SIFT features of ``names`` (relative to ``image_dir``) into a new
+    database."""
+    pycolmap.set_random_seed(opts.seed)
+    eo = pycolmap.FeatureExtractionOptions()
+    eo.num_threads = opts.threads
+    eo.max_image_size = opts.max_image_size
+    eo.sift.max_num_features = opts.max_features
+    eo.sift.peak_threshold = opts.peak_threshold
+    ro = pycolmap.ImageReaderOptions()
+    ro.camera_model = opts.camera_model
+    if opts.camera_params:
+        ro.camera_params = opts.camera_params
+    mode = pycolmap.CameraMode.SINGLE if opts.single_camera else pycolmap.CameraMode.PER_IMAGE
+    pycolmap.extract_features(database, image_dir, image_names=names, camera_mode=mode, reader_options=ro,
+                              extraction_options=eo, device=pycolmap.Device.cpu)
+
+
+_FRAME = re.compile(r"(\d+)(?=\.[^.]+$)")
+
+
+def choose_matcher(names: list[str], has_gps: bool, requested: str = "auto") -> str:
+    """``exhaustive`` up to 100 images; above that ``spatial`` where the
+    images carry GPS, ``sequential`` where the names are numbered frames,
+    else exhaustive."""
+    if requested != "auto":
+        return requested
+    if len(names) <= 100:
+        return "exhaustive"
+    if has_gps:
+        return "spatial"
+    if all(_FRAME.search(n) for n in names):
+        return "sequential"
+    return "exhaustive"
+
+
+def match(database: Path, matcher: str, opts: SfmOptions) -> None:
+    pycolmap.set_random_seed(opts.seed)
+    mo = pycolmap.FeatureMatchingOptions()
+    mo.num_threads = opts.threads
+    vo = pycolmap.TwoViewGeometryOptions()
+    vo.ransac.random_seed = opts.seed
+    kw = dict(matching_options=mo, verification_options=vo, device=pycolmap.Device.cpu)
+    if matcher == "exhaustive":
+        pycolmap.match_exhaustive(database, **kw)
+    elif matcher == "sequential":
+        po = pycolmap.SequentialPairingOptions()
+        po.overlap = opts.sequential_overlap
+        pycolmap.match_sequential(database, pairing_options=po, **kw)
+    elif matcher == "spatial":
+        pycolmap.match_spatial(database, **kw)
+    else:
+        raise ValueError(f"unknown matcher {matcher!r}")
+
+
+def has_gps(database: Path) -> bool:
+    db = pycolmap.Database.open(database)
+    try:
+        return db.num_pose_priors() > 0
+    finally:
+        db.close()
+
+
+def map_images(database: Path, image_dir: Path, out_dir: Path, opts: SfmOptions,
+               seed: int) -> list[pycolmap.Reconstruction]:
+    """Incremental mapping; the models, largest first, are written to
+    ``out_dir/0``, ``out_dir/1`` ..."""
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    out_dir.mkdir(parents=True)
+    pycolmap.set_random_seed(seed)
+    mo = pycolmap.IncrementalPipelineOptions()
+    mo.random_seed = seed
+    mo.num_threads = opts.threads
+    mo.min_model_size = opts.min_model_size
+    raw = out_dir / ".colmap"
+    raw.mkdir()
+    recs = pycolmap.incremental_mapping(database, image_dir, raw, options=mo)
+    models = sorted(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()), reverse=True)
+    shutil.rmtree(raw)
+    for i, r in enumerate(models):
+        d = out_dir / str(i)
+        d.mkdir()
+        r.write(d)
+    return models
+
+
+def load_models(out_dir: Path) -> list[pycolmap.Reconstruction]:
+    dirs = sorted((d for d in out_dir.iterdir() if d.is_dir() and d.name.isdigit()), key=lambda d: int(d.name))
+    return [pycolmap.Reconstruction(d) for d in dirs]
+
+
+@dataclass
+class FeatureStats:
+    images: int
+    keypoints: float
+    keypoints_per_image: dict[str, int]
+    matches: int
+    verified_pairs: int
+    cameras: list[dict[str, Any]] = field(default_factory=list)
+
+    def todict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def feature_stats(database: Path) -> FeatureStats:
+    """Keypoints per image, verified (inlier) matches and the cameras COLMAP
+    inferred, from a database."""
+    db = pycolmap.Database.open(database)
+    try:
+        images = db.read_all_images()
+        per = {im.name: int(db.num_keypoints_for_image(im.image_id)) for im in images}
+        cams = [{"camera_id": int(c.camera_id), "model": c.model_name, "width": int(c.width),
+                 "height": int(c.height), "params": [float(p) for p in c.params],
+                 "prior_focal_length": bool(c.has_prior_focal_length)} for c in db.read_all_cameras()]
+        n = len(images)
+        return FeatureStats(n, (sum(per.values()) / n) if n else 0.0, per, int(db.num_inlier_matches()),
+                            int(db.num_verified_image_pairs()), cams)
+    finally:
+        db.close()
+
+
+def model_stats(models: list[pycolmap.Reconstruction], names: list[str]) -> dict[str, Any]:
+    """The measures of the papers' tables for a list of models (largest
+    first): per model registered images, 3D points, observations (tie
+    points), mean track length and reprojection error; and the images the
+    largest model did not register."""
+    per_model = []
+    for r in models:
+        per_model.append({
+            "registered": int(r.num_reg_images()),
+            "points3D": int(r.num_points3D()),
+            "observations": int(r.compute_num_observations()),
+            "track_length": float(r.compute_mean_track_length()) if r.num_points3D() else 0.0,
+            "reprojection_error": float(r.compute_mean_reprojection_error()) if r.num_points3D() else math.nan,
+        })
+    best = per_model[0] if per_model else {"registered": 0, "points3D": 0, "observations": 0,
+                                           "track_length": 0.0, "reprojection_error": math.nan}
+    registered = set()
+    if models:
+        registered = {models[0].image(i).name for i in models[0].reg_image_ids()}
+    return {"models": len(models), **best, "unregistered": sorted(n for n in names if n not in registered),
+            "per_model": per_model}
+
+
+# ------------------------------------------------------------- pose errors
+
+
+def camera_centres(rec: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
+    return {rec.image(i).name: np.asarray(rec.image(i).projection_center(), dtype=np.float64)
+            for i in rec.reg_image_ids()}
+
+
+def _rotations(rec: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
+    return {rec.image(i).name: np.asarray(rec.image(i).cam_from_world().rotation.matrix(), dtype=np.float64)
+            for i in rec.reg_image_ids()}
+
+
+def pose_errors(rec: pycolmap.Reconstruction, reference: pycolmap.Reconstruction) -> dict[str, Any] | None:
+    """Camera position and rotation errors after a similarity alignment of
+    the model's camera centres onto the reference's (common image names,
+    at least three).  Positions are in reference units and as a percentage
+    of the reference cameras' spread (RMS distance to their centroid)."""
+    src, ref = camera_centres(rec), camera_centres(reference)
+    common = sorted(set(src) & set(ref))
+    if len(common) < 3:
+        return None
+    a = np.array([src[n] for n in common])
+    b = np.array([ref[n] for n in common])
+    spread = float(np.sqrt(((b - b.mean(0)) ** 2).sum(1).mean()))
+    ro = pycolmap.RANSACOptions()
+    ro.max_error = max(0.05 * spread, 1e-9)
+    ro.random_seed = 0
+    sim = None
+    if len(common) >= 4:
+        found = pycolmap.estimate_sim3d_robust(a, b, ro)
+        sim = found.get("tgt_from_src") if isinstance(found, dict) else found
+    if sim is None:
+        sim = pycolmap.estimate_sim3d(a, b)
+    if sim is None:
+        return None
+    m = np.asarray(sim.matrix())
+    moved = (m[:, :3] @ a.T).T + m[:, 3]
+    pos = np.linalg.norm(moved - b, axis=1)
+    r_sim = np.asarray(sim.rotation.matrix())
+    rs, rr = _rotations(rec), _rotations(reference)
+    rot = []
+    for n in common:
+        r_new = rs[n] @ r_sim.T
+        c = (np.trace(rr[n].T @ r_new) - 1.0) / 2.0
+        rot.append(math.degrees(math.acos(min(1.0, max(-1.0, c)))))
+    return {"images": len(common), "position_median": float(np.median(pos)), "position_mean": float(pos.mean()),
+            "position_max": float(pos.max()), "position_median_pct": 100.0 * float(np.median(pos)) / spread,
+            "rotation_median_deg": float(np.median(rot)), "rotation_max_deg": float(max(rot)),
+            "reference_spread": spread}
+
+
+def export_ply(rec: pycolmap.Reconstruction, path: Path) -> None:
+    tmp = path.with_name(path.name + ".part")
+    rec.export_PLY(tmp)
+    tmp.replace(path)
+
+
+def timed(func, *args, **kwargs):
+    t = time.perf_counter()
+    out = func(*args, **kwargs)
+    return out, time.perf_counter() - t
