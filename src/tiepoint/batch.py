@@ -43,7 +43,7 @@ def plan(src: Path, dst: Path) -> list[tuple[Path, Path]]:
 
 
 def map_images(pairs: list[tuple[Path, Path]], func: Callable[[np.ndarray], np.ndarray],
-               jpeg_quality: int = 95, log=sys.stderr) -> BatchResult:
+               jpeg_quality: int = 95, log=None) -> BatchResult:
     """Apply ``func`` to every image and write it like its original.  A file
     that fails is reported on one line and the rest go on."""
     result = BatchResult()
@@ -55,7 +55,7 @@ def map_images(pairs: list[tuple[Path, Path]], func: Callable[[np.ndarray], np.n
         except (ImageError, ValueError, OSError) as e:
             msg = str(e) if str(src) in str(e) else f"{src}: {e}"
             result.failed.append((src, msg))
-            print(f"error: {msg}", file=log)
+            print(f"error: {msg}", file=log or sys.stderr)
     return result
 
 

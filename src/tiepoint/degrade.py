@@ -69,7 +69,7 @@ def vignette(image: np.ndarray, strength: float = 0.6, power: float = 2.0,
         h, w = x.shape[:2]
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
         cx, cy = centre[0] * (w - 1), centre[1] * (h - 1)
-        r = np.hypot((xx - cx) / (w / 2.0), (yy - cy) / (h / 2.0)) / np.sqrt(2.0)
+        r = np.hypot((xx - cx) / max(cx, 1.0), (yy - cy) / max(cy, 1.0)) / np.sqrt(2.0)
         gain = 1.0 - np.float32(strength) * np.power(r, np.float32(power))
         return x * (gain[..., None] if x.ndim == 3 else gain)
 

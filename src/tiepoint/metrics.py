@@ -125,7 +125,11 @@ def _ratio(ce: float, co: float) -> float:
 
 # ------------------------------------------------------------------ edges
 
-_SOBEL_Y = np.array([[1, 2, 1], [0, 0, 0], [-1, -2, -1]], dtype=np.float32) / 8.0
+# MATLAB's kernel is [1 2 1; 0 0 0; -1 -2 -1] / 8 on grey values in [0, 1].  The same
+# test is run on the integer grey levels with the unscaled kernel, so every sum is
+# exact and ties on plateaus are real ties: b_int = (8 x 255)^2 b.
+_SOBEL_Y = np.array([[1, 2, 1], [0, 0, 0], [-1, -2, -1]], dtype=np.float32)
+_SOBEL_SCALE = 8.0 * 255.0
 
 
 def sobel_edges(image: np.ndarray, threshold: float = 0.02, thinning: bool = True) -> np.ndarray:
@@ -139,11 +143,11 @@ def sobel_edges(image: np.ndarray, threshold: float = 0.02, thinning: bool = Tru
     neighbour and at least the next, so a step edge gives one line of pixels
     (second paper; algorithms.md, section 5).
     """
-    g = grey8(image).astype(np.float32) * np.float32(1.0 / 255.0)
+    g = grey8(image).astype(np.float32)
     by = cv2.filter2D(g, cv2.CV_32F, _SOBEL_Y, borderType=cv2.BORDER_REPLICATE)
     bx = cv2.filter2D(g, cv2.CV_32F, np.ascontiguousarray(_SOBEL_Y.T), borderType=cv2.BORDER_REPLICATE)
     b = bx * bx + by * by
-    e = b > np.float32(threshold) ** 2
+    e = b > np.float32((threshold * _SOBEL_SCALE) ** 2)
     if not thinning:
         return e
     p = np.pad(b, 1, mode="edge")

@@ -141,7 +141,7 @@ class Experiment:
             shutil.rmtree(v.images)
         pipeline = resolve(spec.pipeline)
         pairs = [(self.images / n, v.images / n) for n in self.names]
-        result = map_images(pairs, lambda a: run(a, pipeline), self.opts.jpeg_quality, log=sys.stderr)
+        result = map_images(pairs, lambda a: run(a, pipeline), self.opts.jpeg_quality)
         if result.failed:
             raise ExperimentError(f"{spec.name}: {len(result.failed)} images failed to enhance; "
                                   f"first: {result.failed[0][1]}")

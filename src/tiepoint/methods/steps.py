@@ -29,7 +29,8 @@ def _percentiles(plane: np.ndarray, fractions: tuple[float, ...]) -> list[float]
     total = cdf[-1]
     out = []
     for f in fractions:
-        idx = int(np.searchsorted(cdf, f * total, side="left"))
+        # the pixel of 0-based rank f (N - 1) in sorted order: 0 is the minimum, 1 the maximum
+        idx = int(np.searchsorted(cdf, f * (total - 1), side="right"))
         idx = min(max(idx, 0), _HIST_BINS - 1)
         out.append((idx + 0.5) * (1.0 + 1e-6) / _HIST_BINS)
     return out

@@ -1,0 +1,429 @@
+"""The command line, and nothing else: every command parses its arguments
+and calls the library."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+import sys
+import zlib
+from pathlib import Path
+from typing import Any
+
+from . import __version__
+
+EXAMPLES = {
+    "enhance": """examples:
+  tiepoint enhance IMG_0022.jpg out/IMG_0022.jpg --method proposed
+  tiepoint enhance survey/ enhanced/ --method clahe --param clip=3 --param tiles=16
+  tiepoint enhance frames/ frames-clahe/ --method "clahe clip=2 tiles=8 stretch=true"
+  tiepoint enhance dark/ out/ --method "sigmoid, clahe clip=3, autocontrast, bilateral on=luma"
+""",
+    "metrics": """examples:
+  tiepoint metrics IMG_0022.jpg                      # one image
+  tiepoint metrics IMG_0022.jpg out/IMG_0022.jpg --json
+  tiepoint metrics originals/ enhanced/ --csv       # every pair with the same name
+""",
+    "degrade": """examples:
+  tiepoint degrade photo.jpg low.jpg --kind lowlight --param gamma=3 --param beta=0.5 --seed 1
+  tiepoint degrade copr/images/ copr-flat/ --kind contrast --param alpha=0.5
+""",
+    "methods": """examples:
+  tiepoint methods
+  tiepoint methods --json
+""",
+    "compare": """examples:
+  tiepoint compare lom/sofa/low ws-sofa --methods clahe,proposed \\
+      --reference-images lom/sofa/high --reference-model lom/sofa/colmap_reference
+  tiepoint compare frames/ ws-tunnel --methods clahe --camera-model SIMPLE_RADIAL_FISHEYE --matcher sequential
+  tiepoint compare copr/images ws-copr --methods proposed --max-image-size 1600 --threshold 0.002 --repeats 3
+  tiepoint compare dark/ ws --pipeline mine="sigmoid, clahe clip=3, bilateral on=luma"
+""",
+    "demo": """examples:
+  tiepoint demo                  # renders a survey and runs the experiment in ./tiepoint-demo
+  tiepoint demo /tmp/demo --images 12
+""",
+}
+
+
+def _params(items: list[str] | None) -> dict[str, str]:
+    out = {}
+    for item in items or []:
+        key, eq, value = item.partition("=")
+        if not eq or not key:
+            raise SystemExit(f"tiepoint: --param expects KEY=VALUE, got {item!r}")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def _quiet_colmap(verbose: bool) -> None:
+    import pycolmap
+
+    pycolmap.logging.minloglevel = 0 if verbose else 2
+
+
+# ------------------------------------------------------------------ enhance
+
+
+def cmd_enhance(args: argparse.Namespace) -> int:
+    from .batch import map_images, plan
+    from .methods import resolve, run
+
+    try:
+        pipeline = resolve(args.method, **_params(args.param))
+        pairs = plan(Path(args.input), Path(args.output))
+    except (ValueError, FileNotFoundError) as e:
+        print(f"tiepoint: {e}", file=sys.stderr)
+        return 2
+    print(f"pipeline: {pipeline}", file=sys.stderr)
+    result = map_images(pairs, lambda a: run(a, pipeline), args.quality)
+    print(f"{len(result.done)} written, {len(result.failed)} failed", file=sys.stderr)
+    return 0 if result.ok else 1
+
+
+# ------------------------------------------------------------------ metrics
+
+_IMAGE_KEYS = ("entropy", "sd", "mean", "fuzziness", "colorfulness", "edge_count", "edge_density")
+_PAIR_KEYS = ("mse", "psnr", "ambe", "cef")
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {k: _jsonable(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, float):
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        if math.isnan(v):
+            return None
+    return v
+
+
+def _rows(name: str, m: dict[str, Any]) -> dict[str, Any]:
+    row: dict[str, Any] = {"image": name}
+    for side in ("original", "enhanced"):
+        for k, v in m.get(side, {}).items():
+            row[f"{side}.{k}"] = v
+    for k in _PAIR_KEYS:
+        if k in m:
+            row[k] = m[k]
+    return row
+
+
+def _num(v: Any) -> str:
+    if isinstance(v, float):
+        if math.isinf(v):
+            return "inf"
+        if math.isnan(v):
+            return "n/a"
+        return f"{v:.4f}" if abs(v) < 10 else f"{v:.2f}"
+    return str(v)
+
+
+def cmd_metrics(args: argparse.Namespace) -> int:
+    from .batch import same_names
+    from .io.images import ImageError, list_images, read_image
+    from .metrics import metrics
+
+    a = Path(args.original)
+    b = Path(args.enhanced) if args.enhanced else None
+    if a.is_dir():
+        names = [(p, (b / p.relative_to(a)) if b else None) for p in list_images(a)]
+        if b:
+            names = same_names(a, b)
+    else:
+        names = [(a, b)]
+    results, failed = [], 0
+    for pa, pb in names:
+        try:
+            ia = read_image(pa).pixels
+            ib = read_image(pb).pixels if pb is not None else None
+            m = metrics(ia, ib, edges=not args.no_edges)
+        except (ImageError, ValueError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            failed += 1
+            continue
+        results.append((str(pa.relative_to(a)) if a.is_dir() else pa.name, m))
+    if args.json:
+        if len(results) == 1 and not a.is_dir():
+            print(json.dumps(_jsonable(results[0][1]), indent=2))
+        else:
+            print(json.dumps(_jsonable([{"image": n, **m} for n, m in results]), indent=2))
+    elif args.csv or len(results) > 1:
+        rows = [_rows(n, m) for n, m in results]
+        keys = list(dict.fromkeys(k for r in rows for k in r))
+        if args.csv:
+            buf = io.StringIO()
+            w = csv.DictWriter(buf, keys)
+            w.writeheader()
+            for r in rows:
+                w.writerow({k: ("inf" if isinstance(r.get(k), float) and math.isinf(r[k]) else r.get(k, ""))
+                            for k in keys})
+            sys.stdout.write(buf.getvalue())
+        else:
+            print("\t".join(keys))
+            for r in rows:
+                print("\t".join(_num(r.get(k, "")) for k in keys))
+    elif results:
+        name, m = results[0]
+        sides = [s for s in ("original", "enhanced") if s in m]
+        print(f"{'metric':<14}" + "".join(f"{s:>14}" for s in sides))
+        for k in _IMAGE_KEYS:
+            if k in m["original"]:
+                print(f"{k:<14}" + "".join(f"{_num(m[s][k]):>14}" for s in sides))
+        for k in _PAIR_KEYS:
+            if k in m:
+                print(f"{k:<14}{_num(m[k]):>14}")
+    return 1 if failed else 0
+
+
+# ------------------------------------------------------------------ degrade
+
+
+def cmd_degrade(args: argparse.Namespace) -> int:
+    from .batch import map_images, plan
+    from .degrade import DEGRADATIONS
+    from .methods.registry import Param
+
+    func = DEGRADATIONS[args.kind]
+    import inspect
+
+    sig = inspect.signature(func)
+    params: dict[str, Any] = {}
+    for k, v in _params(args.param).items():
+        if k not in sig.parameters or k == "image":
+            names = ", ".join(p for p in sig.parameters if p != "image")
+            print(f"tiepoint: {args.kind} has no parameter {k!r} (it takes: {names})", file=sys.stderr)
+            return 2
+        default = sig.parameters[k].default
+        params[k] = Param(k, default, type(default) if not isinstance(default, tuple) else str).parse(v)
+    try:
+        pairs = plan(Path(args.input), Path(args.output))
+    except (ValueError, FileNotFoundError) as e:
+        print(f"tiepoint: {e}", file=sys.stderr)
+        return 2
+    done = failed = 0
+    for src, dst in pairs:
+        extra = {}
+        if "seed" in sig.parameters:
+            extra["seed"] = args.seed + zlib.crc32(src.name.encode())  # per file, independent of order
+        r = map_images([(src, dst)], lambda a: func(a, **params, **extra), args.quality)
+        done += len(r.done)
+        failed += len(r.failed)
+    print(f"{done} written, {failed} failed", file=sys.stderr)
+    return 1 if failed else 0
+
+
+# ------------------------------------------------------------------ methods
+
+
+def cmd_methods(args: argparse.Namespace) -> int:
+    from .methods import methods
+
+    reg = methods()
+    if args.json:
+        print(json.dumps(reg, indent=2))
+        return 0
+    print("Named methods (each is a pipeline of the steps below):\n")
+    for m in reg:
+        if m["kind"] == "method":
+            print(f"  {m['name']:<10} {m['summary']}\n  {'':<10} pipeline: {m['pipeline']}\n"
+                  f"  {'':<10} source: {m['reference']}")
+            for k, o in m["options"].items():
+                print(f"  {'':<10} option {k}={o['default']}  ({o['help']}; {', '.join(o['choices'])})")
+            print()
+    print("Steps (write pipelines as \"step key=value, step ...\"):\n")
+    for s in reg:
+        if s["kind"] == "step":
+            print(f"  {s['name']:<13} {s['summary']} [{s['domain']}]" + (f" - {s['reference']}" if s["reference"] else ""))
+            for k, p in s["params"].items():
+                extra = f" ({', '.join(p['choices'])})" if p["choices"] else ""
+                print(f"  {'':<15}{k}={p['default']}  {p['help']}{extra}")
+    return 0
+
+
+# ------------------------------------------------------------------ compare
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise SystemExit(f"tiepoint: expected comma-separated numbers, got {text!r}") from None
+
+
+def _experiment_options(args: argparse.Namespace):
+    from .experiment.compare import DEFAULT_SWEEP, ExperimentOptions
+    from .sfm.reconstruct import SfmOptions
+
+    sfm = SfmOptions(camera_model=args.camera_model, single_camera=not args.camera_per_image,
+                     camera_params=args.camera_params, max_image_size=args.max_image_size,
+                     max_features=args.max_features, peak_threshold=args.peak_threshold, matcher=args.matcher,
+                     sequential_overlap=args.overlap, threads=args.threads, seed=args.seed)
+    if args.no_control:
+        thresholds: list[float] = []
+    elif args.threshold is not None:
+        thresholds = [args.threshold]
+    else:
+        thresholds = _floats(args.sweep) if args.sweep else list(DEFAULT_SWEEP)
+    pipelines = {}
+    for item in args.pipeline or []:
+        name, eq, text = item.partition("=")
+        if not eq:
+            raise SystemExit(f"tiepoint: --pipeline expects NAME=PIPELINE, got {item!r}")
+        pipelines[name.strip()] = text.strip()
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else []
+    return ExperimentOptions(methods=methods, pipelines=pipelines, thresholds=thresholds,
+                             reference_images=Path(args.reference_images) if args.reference_images else None,
+                             reference_model=Path(args.reference_model) if args.reference_model else None,
+                             repeats=args.repeats, colours=args.colours, jpeg_quality=args.quality, sfm=sfm)
+
+
+def _add_sfm_options(p: argparse.ArgumentParser) -> None:
+    from .sfm.reconstruct import CAMERA_MODELS, COLMAP_PEAK_THRESHOLD, MATCHERS
+
+    g = p.add_argument_group("reconstruction (pycolmap, the same for every variant)")
+    g.add_argument("--camera-model", default="SIMPLE_RADIAL", choices=CAMERA_MODELS,
+                   help="COLMAP camera model; SIMPLE_RADIAL_FISHEYE for wide action cameras (default %(default)s)")
+    g.add_argument("--camera-per-image", action="store_true", help="one camera per image instead of one for all")
+    g.add_argument("--camera-params", default="", help="known intrinsics as COLMAP's list, e.g. 'f,cx,cy,k'")
+    g.add_argument("--max-image-size", type=int, default=3200, help="longest side for feature extraction (default %(default)s)")
+    g.add_argument("--max-features", type=int, default=8192, help="SIFT features per image (default %(default)s)")
+    g.add_argument("--peak-threshold", type=float, default=COLMAP_PEAK_THRESHOLD,
+                   help="SIFT peak threshold of every variant but the sweep (COLMAP's default %(default).5f)")
+    g.add_argument("--matcher", default="auto", choices=MATCHERS,
+                   help="auto: exhaustive up to 100 images, else spatial with GPS, sequential for numbered frames")
+    g.add_argument("--overlap", type=int, default=10, help="sequential matcher: neighbours per image (default %(default)s)")
+    g.add_argument("--threads", type=int, default=-1, help="threads for COLMAP (-1: all cores)")
+    g.add_argument("--seed", type=int, default=0, help="random seed of every COLMAP stage (default %(default)s)")
+    g.add_argument("--quality", type=int, default=95, help="JPEG quality of enhanced images (default %(default)s)")
+    g.add_argument("--verbose", action="store_true", help="show COLMAP's own log")
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from .experiment.compare import Experiment, ExperimentError
+
+    _quiet_colmap(args.verbose)
+    try:
+        opts = _experiment_options(args)
+        doc = Experiment(args.images, args.workspace, opts).run(command=" ".join(["tiepoint"] + sys.argv[1:]))
+    except (ExperimentError, ValueError) as e:
+        print(f"tiepoint: {e}", file=sys.stderr)
+        return 2
+    print(Path(args.workspace, "tables.md").read_text())
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from .experiment.compare import Experiment, ExperimentOptions
+    from .experiment.synthetic import SurveySpec, make_survey
+    from .sfm.reconstruct import SfmOptions
+
+    _quiet_colmap(args.verbose)
+    root = Path(args.workspace)
+    cols = max(2, round(math.sqrt(args.images * 4 / 3)))
+    rows = max(2, math.ceil(args.images / cols))
+    spec = SurveySpec(cols=cols, rows=rows, seed=args.seed)
+    print(f"Rendering a synthetic survey of {cols * rows} images into {root / 'survey'} ...", file=sys.stderr)
+    survey = make_survey(root / "survey", spec)
+    opts = ExperimentOptions(methods=["clahe", "proposed"], reference_images=survey.bright,
+                             reference_model=survey.truth, sfm=SfmOptions(seed=args.seed, threads=args.threads))
+    doc = Experiment(survey.dark, root / "experiment", opts).run(command=" ".join(["tiepoint"] + sys.argv[1:]))
+    print(Path(root, "experiment", "tables.md").read_text())
+    print("The 'dark' images are the survey darkened, vignetted and made noisy; 'reference' is the same flight in\n"
+          "good light; camera errors are against the true poses the survey was rendered with.\n"
+          f"Everything is in {root}: survey/ (images, truth, gcp_list.txt), experiment/ (models, PLY, results.json).")
+    return 0
+
+
+# -------------------------------------------------------------------- main
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="tiepoint", description="Enhance dark, hazy or low-contrast survey images "
+                                "for Structure-from-Motion, and measure whether it helped.")
+    p.add_argument("--version", action="version", version=f"tiepoint {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+    fmt = argparse.RawDescriptionHelpFormatter
+
+    e = sub.add_parser("enhance", help="enhance an image or a folder", epilog=EXAMPLES["enhance"], formatter_class=fmt,
+                       description="Enhance an image file or every image in a folder (sub-folders mirrored). "
+                       "Outputs keep the input's format, bit depth, size, pixel layout and metadata.")
+    e.add_argument("input")
+    e.add_argument("output")
+    e.add_argument("--method", "-m", default="proposed", help="a method name (tiepoint methods) or a pipeline string")
+    e.add_argument("--param", "-p", action="append", metavar="KEY=VALUE", help="set a parameter (repeatable)")
+    e.add_argument("--quality", type=int, default=95, help="JPEG quality (default %(default)s)")
+    e.set_defaults(func=cmd_enhance)
+
+    m = sub.add_parser("metrics", help="image quality metrics", epilog=EXAMPLES["metrics"], formatter_class=fmt,
+                       description="Entropy, SD, mean, fuzziness, colourfulness and Sobel edges of an image; with "
+                       "an enhanced image also MSE, PSNR (inf for identical images), AMBE and CEF. Folders are "
+                       "paired by file name.")
+    m.add_argument("original")
+    m.add_argument("enhanced", nargs="?")
+    out = m.add_mutually_exclusive_group()
+    out.add_argument("--json", action="store_true", help="one JSON object (a list for folders); inf as \"inf\"")
+    out.add_argument("--csv", action="store_true", help="CSV, one row per image")
+    m.add_argument("--no-edges", action="store_true", help="skip the Sobel edge comparison")
+    m.set_defaults(func=cmd_metrics)
+
+    d = sub.add_parser("degrade", help="make test inputs: contrast reduction, low light, vignetting",
+                       epilog=EXAMPLES["degrade"], formatter_class=fmt)
+    d.add_argument("input")
+    d.add_argument("output")
+    d.add_argument("--kind", choices=("contrast", "lowlight", "vignette"), default="lowlight")
+    d.add_argument("--param", "-p", action="append", metavar="KEY=VALUE",
+                   help="contrast: alpha; lowlight: a, beta, gamma, peak, sigma; vignette: strength, power")
+    d.add_argument("--seed", type=int, default=0, help="noise seed (combined with each file name)")
+    d.add_argument("--quality", type=int, default=95)
+    d.set_defaults(func=cmd_degrade)
+
+    ms = sub.add_parser("methods", help="list methods and steps with parameters", epilog=EXAMPLES["methods"],
+                        formatter_class=fmt)
+    ms.add_argument("--json", action="store_true")
+    ms.set_defaults(func=cmd_methods)
+
+    c = sub.add_parser("compare", help="reconstruct original, enhanced and control variants and compare",
+                       epilog=EXAMPLES["compare"], formatter_class=fmt,
+                       description="Reconstruct the images with COLMAP as they are, after each enhancement, and "
+                       "with a lowered SIFT threshold (the control), with identical options and seeds; write "
+                       "models, PLY clouds, results.json and tables.md into WORKSPACE. A second run resumes.")
+    c.add_argument("images", help="folder of original images")
+    c.add_argument("workspace", help="output folder")
+    c.add_argument("--methods", default="clahe,proposed", help="comma-separated method names (default %(default)s)")
+    c.add_argument("--pipeline", action="append", metavar="NAME=PIPELINE", help="an extra variant from a pipeline")
+    ctl = c.add_mutually_exclusive_group()
+    ctl.add_argument("--sweep", help="SIFT thresholds of the control sweep (default 0.004,0.002,0.001)")
+    ctl.add_argument("--threshold", type=float, help="one fixed control threshold instead of a sweep")
+    ctl.add_argument("--no-control", action="store_true", help="run no threshold control (not recommended)")
+    c.add_argument("--reference-images", help="a reference set with the same file names (e.g. normal-light twins)")
+    c.add_argument("--reference-model", help="a COLMAP model to measure camera pose errors against")
+    c.add_argument("--repeats", type=int, default=1, help="mapping runs per variant with seeds seed..seed+N-1")
+    c.add_argument("--colours", choices=("original", "enhanced"), default="original",
+                   help="point colours of enhanced variants (default: from the original images)")
+    _add_sfm_options(c)
+    c.set_defaults(func=cmd_compare)
+
+    dm = sub.add_parser("demo", help="render the built-in synthetic survey and run the experiment on it",
+                        epilog=EXAMPLES["demo"], formatter_class=fmt)
+    dm.add_argument("workspace", nargs="?", default="tiepoint-demo")
+    dm.add_argument("--images", type=int, default=20, help="about how many images to render (default %(default)s)")
+    dm.add_argument("--seed", type=int, default=0)
+    dm.add_argument("--threads", type=int, default=-1)
+    dm.add_argument("--verbose", action="store_true")
+    dm.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

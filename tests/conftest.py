@@ -1,0 +1,30 @@
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def shared(*parts: str) -> Path:
+    """A path in ../shared/data, or skip the test with the reason."""
+    p = SHARED.joinpath(*parts)
+    if not p.exists():
+        pytest.skip(f"real data not available: {p} is missing (tests read ../shared/data beside the checkout)")
+    return p
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(1234)
+
+
+@pytest.fixture
+def natural(rng):
+    """A 96x128 RGB uint8 test image with smooth structure, edges and noise."""
+    yy, xx = np.mgrid[0:96, 0:128].astype(np.float32)
+    r = 0.4 + 0.3 * np.sin(xx / 9.0) * np.cos(yy / 13.0)
+    g = 0.35 + 0.25 * np.cos(xx / 17.0 + yy / 11.0)
+    b = 0.3 + 0.2 * (xx > 64)
+    img = np.stack([r, g, b], -1) + rng.normal(0, 0.02, (96, 128, 3))
+    return (np.clip(img, 0, 1) * 200).astype(np.uint8)

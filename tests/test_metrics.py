@@ -1,0 +1,115 @@
+import math
+
+import numpy as np
+import pytest
+
+from tiepoint.metrics import mean_grey, metrics as all_metrics
+from tiepoint.metrics import (ambe, cef, colorfulness, entropy, fuzziness, mse, psnr, sd, sobel_edges)
+
+
+def grey(values, shape=(16, 16)):
+    return np.asarray(values, np.uint8).reshape(shape)
+
+
+def test_entropy_of_known_histograms():
+    assert entropy(np.full((8, 8), 77, np.uint8)) == 0.0
+    half = np.zeros((8, 8), np.uint8)
+    half[:, 4:] = 200
+    assert entropy(half) == pytest.approx(1.0)  # two equal bins: 1 bit
+    assert entropy(np.arange(256, dtype=np.uint8).reshape(16, 16)) == pytest.approx(8.0)  # uniform: 8 bits
+    quarter = np.repeat(np.array([0, 1, 2, 3], np.uint8) * 60, [8, 4, 2, 2]).reshape(4, 4)
+    # p = 1/2, 1/4, 1/8, 1/8 -> 0.5 + 0.5 + 0.375 + 0.375 = 1.75 bits
+    assert entropy(quarter) == pytest.approx(1.75)
+
+
+def test_sd_and_mean():
+    half = np.zeros((8, 8), np.uint8)
+    half[:, 4:] = 200
+    assert sd(half) == pytest.approx(100.0)  # population SD of {0, 200}
+    assert mean_grey(half) == pytest.approx(100.0)
+
+
+@pytest.mark.parametrize("g,expected", [
+    (0, 0.0),      # p = sin(pi/2) = 1 -> min(1, 0) = 0
+    (255, 0.0),    # p = 0
+    (170, 1.0),    # p = sin(pi/6) = 0.5 -> 2 x 0.5
+    (85, 2 * (1 - math.sqrt(3) / 2)),  # p = sin(pi/3)
+])
+def test_fuzziness_of_constant_images(g, expected):
+    assert fuzziness(np.full((10, 10), g, np.uint8)) == pytest.approx(expected, abs=1e-12)
+
+
+def test_colorfulness_of_synthetic_fields():
+    flat = np.zeros((10, 10, 3), np.uint8)
+    flat[:] = (200, 100, 50)
+    # rg = 100, yb = 150 - 50 = 100 everywhere: CM = 0.3 sqrt(100^2 + 100^2)
+    assert colorfulness(flat) == pytest.approx(0.3 * math.sqrt(2e4), rel=1e-6)
+    split = np.zeros((10, 10, 3), np.uint8)
+    split[:, :5] = (255, 0, 0)
+    split[:, 5:] = (0, 255, 0)
+    # rg = +-255: mean 0, sd 255; yb = 127.5: mean 127.5, sd 0 -> 255 + 0.3 x 127.5
+    assert colorfulness(split) == pytest.approx(255 + 0.3 * 127.5, rel=1e-6)
+    # signed, not absolute: a red/green split and an all-red field differ
+    assert colorfulness(grey(np.full(256, 90))) == 0.0
+
+
+def test_cef():
+    a = np.zeros((4, 4, 3), np.uint8)
+    a[:] = (200, 100, 50)
+    b = np.zeros((4, 4, 3), np.uint8)
+    b[:] = (250, 50, 0)
+    assert cef(a, b) == pytest.approx(colorfulness(b) / colorfulness(a))
+    g = grey(np.full(16, 30), (4, 4))
+    assert math.isnan(cef(g, g))
+
+
+def test_psnr_of_known_noise():
+    a = np.full((20, 20, 3), 128, np.uint8)
+    b = a.copy()
+    b[::2] += 5
+    b[1::2] -= 5  # every value off by exactly 5: MSE 25
+    assert mse(a, b) == pytest.approx(25.0)
+    assert psnr(a, b) == pytest.approx(10 * math.log10(255 ** 2 / 25))
+    assert psnr(a, a) == math.inf
+    assert ambe(a, b) == pytest.approx(0.0, abs=1e-9)
+    with pytest.raises(ValueError, match="shape"):
+        mse(a, a[:10])
+
+
+def test_psnr_uint16_on_8bit_scale():
+    a = np.full((10, 10), 1000, np.uint16)
+    b = a + 257  # one 8-bit level
+    assert mse(a, b) == pytest.approx(1.0, rel=1e-5)
+
+
+def test_edges_of_a_step_one_line_per_row():
+    img = np.zeros((30, 40), np.uint8)
+    img[:, 20:] = 200
+    e = sobel_edges(img)
+    assert e.sum() == 30  # thinning leaves one pixel per row
+    assert e[:, 19].all()  # the last dark column is strictly above its left neighbour
+    unthinned = sobel_edges(img, thinning=False)
+    assert unthinned.sum() == 60  # columns 19 and 20 both see the jump
+    horizontal = sobel_edges(img.T.copy())
+    assert horizontal.sum() == 30 and horizontal[19].all()
+
+
+def test_edges_of_ramps_follow_the_threshold():
+    x = np.arange(60, dtype=np.float64)
+    # |bx| of a ramp of slope s (levels per pixel) is s / 255: below 0.02 for s = 4, above for s = 8
+    gentle = np.tile(np.round(20 + 4 * x[:50]), (10, 1)).astype(np.uint8)
+    steep = np.tile(np.round(8 * x[:30]), (10, 1)).astype(np.uint8)
+    assert sobel_edges(gentle).sum() == 0
+    # a steep ramp is above threshold everywhere but thinning keeps only the column next to
+    # the replicated border, where b first reaches its plateau
+    e = sobel_edges(steep)
+    assert e.sum() == 10 and e[:, 1].all()
+
+
+def test_metrics_dict_layout():
+    a = np.full((10, 10, 3), 100, np.uint8)
+    m = all_metrics(a)
+    assert set(m) == {"original"}
+    assert {"entropy", "sd", "fuzziness", "colorfulness", "edge_count", "edge_density"} <= set(m["original"])
+    m = all_metrics(a, a)
+    assert m["psnr"] == math.inf and m["mse"] == 0 and m["ambe"] == 0

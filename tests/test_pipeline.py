@@ -1,0 +1,113 @@
+import numpy as np
+import pytest
+
+import tiepoint
+from tiepoint import enhance
+from tiepoint.methods import METHODS, STEPS, parse, resolve
+from tiepoint.methods.colour import rgb_to_yiq, to_float
+
+ALL = list(METHODS) + ["sigmoid", "autocontrast", "bilateral on=luma", "gamma g=0.7", "stretch low=1 high=99"]
+
+
+def _as(natural, dtype, layout):
+    img = natural
+    if dtype == np.uint16:
+        img = img.astype(np.uint16) * 257
+    elif dtype == np.float32:
+        img = img.astype(np.float32) / 255
+    if layout == "grey":
+        img = img[..., 1].copy()
+    elif layout == "grey1":
+        img = img[..., 1:2].copy()
+    elif layout == "rgba":
+        alpha = np.arange(img.shape[0] * img.shape[1]).reshape(img.shape[:2]) % 251
+        alpha = (alpha / 250.0).astype(img.dtype) if img.dtype == np.float32 else alpha.astype(img.dtype)
+        img = np.concatenate([img, alpha[..., None]], axis=2)
+    return img
+
+
+@pytest.mark.parametrize("method", ALL)
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32])
+@pytest.mark.parametrize("layout", ["rgb", "grey", "grey1", "rgba"])
+def test_shape_dtype_kept_and_alpha_untouched(natural, method, dtype, layout):
+    img = _as(natural, dtype, layout)
+    out = enhance(img, method)
+    assert out.shape == img.shape and out.dtype == img.dtype
+    assert out is not img and not np.shares_memory(out, img)
+    if layout == "rgba":
+        assert np.array_equal(out[..., 3], img[..., 3])
+    if dtype == np.float32:
+        assert out.min() >= 0 and out.max() <= 1
+
+
+@pytest.mark.parametrize("method", list(METHODS))
+def test_deterministic_and_input_untouched(natural, method):
+    before = natural.copy()
+    a = enhance(natural, method)
+    b = enhance(natural, method)
+    assert np.array_equal(a, b)
+    assert np.array_equal(natural, before)
+
+
+def test_named_methods_are_pipelines(natural):
+    assert np.array_equal(enhance(natural, "proposed"),
+                          enhance(natural, "sigmoid, clahe clip_matlab=0.01 tiles=8, autocontrast, bilateral"))
+    assert np.array_equal(enhance(natural, "amce", order="clahe-first"),
+                          enhance(natural, "clahe clip=4 tiles=8, sigmoid, autocontrast"))
+    assert not np.array_equal(enhance(natural, "amce"), enhance(natural, "amce", order="clahe-first"))
+
+
+def test_luminance_steps_keep_chrominance(natural):
+    # a luma-only pipeline changes Y and keeps I and Q wherever the result stays in gamut
+    dark = (natural // 3).astype(np.uint8)
+    out = enhance(dark, "sigmoid")
+    a, b = rgb_to_yiq(to_float(dark)), rgb_to_yiq(to_float(out))
+    in_gamut = to_float(out).max(axis=2) < 0.99
+    assert in_gamut.mean() > 0.9
+    np.testing.assert_allclose(b[..., 1:][in_gamut], a[..., 1:][in_gamut], atol=3 / 255)
+    assert (b[..., 0] > a[..., 0] + 0.01).mean() > 0.9
+
+
+def test_params_override_and_errors():
+    p = resolve("proposed", clip=3, sigma_color=0.05)
+    clahe = next(c for c in p if c.step.name == "clahe")
+    assert clahe.values["clip"] == 3.0 and clahe.values["clip_matlab"] is None
+    assert "sigma_color=0.05" in str(p)
+    assert "clip=2.0" in str(resolve("proposed", **{"clahe.clip": "2"}))
+    with pytest.raises(ValueError, match="ambiguous"):
+        resolve("sigmoid, autocontrast, stretch", low=1)
+    with pytest.raises(ValueError, match="no step"):
+        resolve("proposed", nonsense=1)
+    with pytest.raises(ValueError, match="unknown step"):
+        parse("sigmoid, blur")
+    with pytest.raises(ValueError, match="key=value"):
+        parse("clahe clip")
+    with pytest.raises(ValueError, match="expects float"):
+        parse("clahe clip=high")
+    with pytest.raises(ValueError, match="must be one of"):
+        parse("bilateral on=hsv")
+    with pytest.raises(ValueError):
+        parse("")
+
+
+def test_pipeline_string_round_trips():
+    p = parse("sigmoid, clahe clip=3 tiles=8, autocontrast, bilateral sigma_color=0.1")
+    assert [c.step.name for c in p] == ["sigmoid", "clahe", "autocontrast", "bilateral"]
+    assert str(parse(str(p))) == str(p)
+
+
+def test_registry_lists_methods_and_steps():
+    reg = tiepoint.methods()
+    names = {m["name"] for m in reg}
+    assert {"he", "clahe", "amce", "proposed"} <= names and set(STEPS) <= names
+    clahe = next(m for m in reg if m["name"] == "clahe" and m["kind"] == "step")
+    assert clahe["params"]["tiles"]["default"] == 8
+
+
+def test_bad_arrays():
+    with pytest.raises(ValueError, match="dtype"):
+        enhance(np.zeros((4, 4, 3), np.int32))
+    with pytest.raises(ValueError, match="shape"):
+        enhance(np.zeros((4, 4, 5), np.uint8))
+    with pytest.raises(TypeError):
+        enhance([[1, 2]])
