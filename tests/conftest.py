@@ -6,12 +6,17 @@ import pytest
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
-def shared(*parts: str) -> Path:
+def shared_path(*parts: str) -> Path:
     """A path in ../shared/data, or skip the test with the reason."""
     p = SHARED.joinpath(*parts)
     if not p.exists():
         pytest.skip(f"real data not available: {p} is missing (tests read ../shared/data beside the checkout)")
     return p
+
+
+@pytest.fixture
+def shared():
+    return shared_path
 
 
 @pytest.fixture

@@ -280,7 +280,8 @@ def _experiment_options(args: argparse.Namespace):
     return ExperimentOptions(methods=methods, pipelines=pipelines, thresholds=thresholds,
                              reference_images=Path(args.reference_images) if args.reference_images else None,
                              reference_model=Path(args.reference_model) if args.reference_model else None,
-                             repeats=args.repeats, colours=args.colours, jpeg_quality=args.quality, sfm=sfm)
+                             repeats=args.repeats, colours=args.colours, jpeg_quality=args.quality,
+                             jobs=args.jobs, sfm=sfm)
 
 
 def _add_sfm_options(p: argparse.ArgumentParser) -> None:
@@ -298,7 +299,11 @@ def _add_sfm_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--matcher", default="auto", choices=MATCHERS,
                    help="auto: exhaustive up to 100 images, else spatial with GPS, sequential for numbered frames")
     g.add_argument("--overlap", type=int, default=10, help="sequential matcher: neighbours per image (default %(default)s)")
-    g.add_argument("--threads", type=int, default=-1, help="threads for COLMAP (-1: all cores)")
+    g.add_argument("--threads", type=int, default=1,
+                   help="threads per COLMAP call (default 1: bit-identical results; more is faster for one "
+                        "variant but COLMAP's multi-threaded matching and bundle adjustment are not deterministic)")
+    g.add_argument("--jobs", type=int, default=0,
+                   help="variants reconstructed at once in separate processes (default: one per core)")
     g.add_argument("--seed", type=int, default=0, help="random seed of every COLMAP stage (default %(default)s)")
     g.add_argument("--quality", type=int, default=95, help="JPEG quality of enhanced images (default %(default)s)")
     g.add_argument("--verbose", action="store_true", help="show COLMAP's own log")
@@ -331,7 +336,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"Rendering a synthetic survey of {cols * rows} images into {root / 'survey'} ...", file=sys.stderr)
     survey = make_survey(root / "survey", spec)
     opts = ExperimentOptions(methods=["clahe", "proposed"], reference_images=survey.bright,
-                             reference_model=survey.truth, sfm=SfmOptions(seed=args.seed, threads=args.threads))
+                             reference_model=survey.truth, jobs=args.jobs, sfm=SfmOptions(seed=args.seed))
     doc = Experiment(survey.dark, root / "experiment", opts).run(command=" ".join(["tiepoint"] + sys.argv[1:]))
     print(Path(root, "experiment", "tables.md").read_text())
     print("The 'dark' images are the survey darkened, vignetted and made noisy; 'reference' is the same flight in\n"
@@ -414,7 +419,7 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("workspace", nargs="?", default="tiepoint-demo")
     dm.add_argument("--images", type=int, default=20, help="about how many images to render (default %(default)s)")
     dm.add_argument("--seed", type=int, default=0)
-    dm.add_argument("--threads", type=int, default=-1)
+    dm.add_argument("--jobs", type=int, default=0, help="variants at once (default: one per core)")
     dm.add_argument("--verbose", action="store_true")
     dm.set_defaults(func=cmd_demo)
     return p

@@ -20,10 +20,13 @@ similarity alignment.  With ``repeats`` > 1 the mapping runs with seeds
 from __future__ import annotations
 
 import math
+import multiprocessing
+import os
 import platform
 import shutil
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -58,6 +61,7 @@ class ExperimentOptions:
     repeats: int = 1
     colours: str = "original"
     jpeg_quality: int = 95
+    jobs: int = 0  # variants reconstructed at once, each in its own process (0: one per core)
     sfm: R.SfmOptions = field(default_factory=R.SfmOptions)
 
     def __post_init__(self) -> None:
@@ -207,6 +211,7 @@ class Experiment:
                         m.write(out / str(i_m))
                 if models:
                     R.export_ply(models[0], v.ply(seed))
+                models = R.load_models(out)  # measure what is on disk, so a resumed run reads the same
                 done = v.record(f"map-{seed}", map_key, seconds=dt)
                 self.log(f"  {spec.name}: seed {seed}: {len(models)} model(s), "
                          f"{models[0].num_reg_images() if models else 0}/{len(names)} registered, "
@@ -233,7 +238,9 @@ class Experiment:
         out["colmap_seconds"] = colmap_s
         out["enhance_seconds"] = stage.get("enhance", {}).get("seconds", 0.0)
         out["seconds"] = colmap_s + out["enhance_seconds"]
+        # this run only (stages skipped on a resume cost nothing here)
         out["run_seconds"] = time.perf_counter() - t0
+        out["run_colmap_seconds"] = seconds["extract"] + seconds["match"] + seconds["map"]
         out["paths"] = {"images": str(image_dir), "database": str(v.database),
                         "models": [str(v.sparse(r["seed"])) for r in repeats],
                         "ply": [str(v.ply(r["seed"])) for r in repeats if v.ply(r["seed"]).exists()]}
@@ -247,27 +254,48 @@ class Experiment:
         self.ws.root.mkdir(parents=True, exist_ok=True)
         write_json(self.ws.experiment, {"images": str(self.images), "options": self.opts.todict(),
                                         "command": command, "versions": versions()})
-        results = []
-        for spec in specs:
-            self.log(f"[{spec.name}] {spec.kind}" + (f": {spec.pipeline}" if spec.pipeline else
-                                                      f", SIFT peak threshold {spec.peak_threshold:g}"))
-            results.append(self.run_variant(spec))
+        jobs = min(self.opts.jobs or os.cpu_count() or 1, len(specs))
+        t_variants = time.perf_counter()
+        if jobs > 1:
+            ctx = multiprocessing.get_context("spawn")
+            level = int(pycolmap.logging.minloglevel)
+            with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+                results = list(pool.map(_run_in_process, [(self.images, self.ws.root, self.opts, s, level)
+                                                          for s in specs]))
+        else:
+            results = [self._announce_and_run(s) for s in specs]
+        t_variants = time.perf_counter() - t_variants
         check_cameras(results)
         control = pick_control(results)
         total = time.perf_counter() - t0
-        colmap = sum(r["colmap_seconds"] for r in results)
-        enhance = sum(r["enhance_seconds"] for r in results)
+        colmap = sum(r["run_colmap_seconds"] for r in results)
+        enhance = sum(r["enhance_seconds"] for r in results if r["run_colmap_seconds"] > 0)
+        busy = sum(r["run_seconds"] for r in results) + (total - t_variants)
+        own = busy - colmap
         doc = {
             "tiepoint": __version__, "versions": versions(), "images": str(self.images), "command": command,
             "options": self.opts.todict(), "control": control, "variants": results,
             "summary": summarise(results, control),
-            "timing": {"total_seconds": total, "colmap_seconds": colmap, "enhance_seconds": enhance,
-                       "other_seconds": max(total - colmap - enhance, 0.0),
-                       "overhead_fraction": max(total - colmap, 0.0) / total if total else 0.0},
+            "timing": {"wall_seconds": total, "jobs": jobs, "busy_seconds": busy, "colmap_seconds": colmap,
+                       "enhance_seconds": enhance, "other_seconds": max(own - enhance, 0.0),
+                       "overhead_fraction": own / busy if busy else 0.0,
+                       "other_fraction": max(own - enhance, 0.0) / busy if busy else 0.0},
         }
         write_json(self.ws.results, doc)
         write_atomic(self.ws.tables, tables_markdown(doc).encode())
         return doc
+
+
+    def _announce_and_run(self, spec: VariantSpec) -> dict[str, Any]:
+        self.log(f"[{spec.name}] {spec.kind}" + (f": {spec.pipeline}" if spec.pipeline else
+                                                  f", SIFT peak threshold {spec.peak_threshold:g}"))
+        return self.run_variant(spec)
+
+
+def _run_in_process(job: tuple) -> dict[str, Any]:
+    images, root, opts, spec, level = job
+    pycolmap.logging.minloglevel = level
+    return Experiment(images, root, opts)._announce_and_run(spec)
 
 
 def versions() -> dict[str, str]:

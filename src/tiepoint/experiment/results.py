@@ -75,7 +75,8 @@ def tables_markdown(doc: dict[str, Any]) -> str:
             lines.append(f"- {name}: {', '.join(files)}")
     t = doc["timing"]
     lines += ["", "## Where the time went", "",
-              f"Total {t['total_seconds']:.1f} s: COLMAP {t['colmap_seconds']:.1f} s, enhancement "
-              f"{t['enhance_seconds']:.1f} s, everything else {t['other_seconds']:.1f} s "
-              f"(Tiepoint's share {100 * t['overhead_fraction']:.1f} %).", ""]
+              f"Wall time {t['wall_seconds']:.1f} s with {t['jobs']} variant(s) at a time; of "
+              f"{t['busy_seconds']:.1f} s of work, COLMAP took {t['colmap_seconds']:.1f} s, the enhancement "
+              f"{t['enhance_seconds']:.1f} s and everything else (I/O, statistics, PLY, JSON) "
+              f"{t['other_seconds']:.1f} s ({100 * t['other_fraction']:.1f} %).", ""]
     return "\n".join(lines)

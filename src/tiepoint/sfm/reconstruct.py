@@ -31,6 +31,12 @@ class SfmOptions:
     ``camera_params`` fixes known intrinsics (COLMAP's comma list for the
     model, for example ``"f,cx,cy,k"`` for SIMPLE_RADIAL); empty lets COLMAP
     start from EXIF or 1.2 x the longer side.
+
+    ``threads`` is per COLMAP call.  One thread (the default) gives
+    bit-identical databases and models for the same seed; COLMAP's
+    multi-threaded matching and bundle adjustment do not (measured on the
+    synthetic survey: a few matches and points differ between runs).  The
+    experiment runs variants in parallel processes instead.
     """
 
     camera_model: str = "SIMPLE_RADIAL"
@@ -41,7 +47,7 @@ class SfmOptions:
     peak_threshold: float = COLMAP_PEAK_THRESHOLD
     matcher: str = "auto"
     sequential_overlap: int = 10
-    threads: int = -1
+    threads: int = 1
     seed: int = 0
     min_model_size: int = 3
 
