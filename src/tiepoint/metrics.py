@@ -14,7 +14,8 @@ import math
 import cv2
 import numpy as np
 
-from .methods.colour import check_image, grey8, split_alpha, to_float
+from . import kernels as K
+from .methods.colour import check_image, grey8, split_alpha
 
 _LEVELS = np.arange(256, dtype=np.float64)
 
@@ -23,6 +24,36 @@ def grey_histogram(image: np.ndarray) -> np.ndarray:
     """256-bin histogram (float64 counts) of the grey image."""
     g = image if (image.dtype == np.uint8 and image.ndim == 2) else grey8(image)
     return cv2.calcHist([g], [0], None, [256], [0, 256]).ravel().astype(np.float64)
+
+
+def _scale255(a: np.ndarray) -> float:
+    return {np.dtype(np.uint8): 1.0, np.dtype(np.uint16): 255.0 / 65535.0}.get(a.dtype, 255.0)
+
+
+def _colour(image: np.ndarray) -> np.ndarray:
+    check_image(image)
+    colour, _ = split_alpha(image)
+    if colour.ndim == 3 and colour.shape[2] == 1:
+        colour = colour[..., 0]
+    if colour.dtype == np.float32:
+        colour = np.clip(colour, 0.0, 1.0)
+    return np.ascontiguousarray(colour)
+
+
+def _stats(image: np.ndarray) -> tuple[np.ndarray, float]:
+    """One pass: grey histogram and colourfulness."""
+    c = _colour(image)
+    if c.ndim == 2:
+        return grey_histogram(c if c.dtype == np.uint8 else grey8(c)), 0.0
+    if c.dtype == np.uint8:
+        hist, s_rg, s_rg2, s_yb, s_yb2 = K.colour_stats8(c)
+    else:
+        hist, s_rg, s_rg2, s_yb, s_yb2 = K.colour_stats(c, _scale255(c))
+    n = c.shape[0] * c.shape[1]
+    m_rg, m_yb = s_rg / n, s_yb / n
+    v_rg = max(s_rg2 / n - m_rg ** 2, 0.0)
+    v_yb = max(s_yb2 / n - m_yb ** 2, 0.0)
+    return hist.astype(np.float64), math.sqrt(v_rg + v_yb) + 0.3 * math.sqrt(m_rg ** 2 + m_yb ** 2)
 
 
 def _hist(image_or_hist: np.ndarray) -> np.ndarray:
@@ -61,30 +92,12 @@ def fuzziness(image: np.ndarray) -> float:
     return float(2.0 * (h * np.minimum(p, 1.0 - p)).sum() / h.sum())
 
 
-def _rgb255(image: np.ndarray) -> np.ndarray:
-    check_image(image)
-    colour, _ = split_alpha(image)
-    if colour.ndim == 3 and colour.shape[2] == 1:
-        colour = colour[..., 0]
-    if colour.dtype == np.uint8:
-        return colour.astype(np.float32)
-    return to_float(colour) * np.float32(255.0)
-
-
 def colorfulness(image: np.ndarray) -> float:
     """Colourfulness (Hasler and Suesstrunk 2003) on 0-255 RGB:
     ``rg = R - G``, ``yb = (R + G)/2 - B``,
     ``CM = sqrt(sd(rg)^2 + sd(yb)^2) + 0.3 sqrt(mean(rg)^2 + mean(yb)^2)``
     (signed rg and yb).  A grey image has CM = 0."""
-    f = _rgb255(image)
-    if f.ndim == 2:
-        return 0.0
-    r, g, b = cv2.split(f)
-    rg = r - g
-    yb = (r + g) * np.float32(0.5) - b
-    m_rg, s_rg = (float(v[0][0]) for v in cv2.meanStdDev(rg))
-    m_yb, s_yb = (float(v[0][0]) for v in cv2.meanStdDev(yb))
-    return math.sqrt(s_rg ** 2 + s_yb ** 2) + 0.3 * math.sqrt(m_rg ** 2 + m_yb ** 2)
+    return _stats(image)[1]
 
 
 def _same_shape(a: np.ndarray, b: np.ndarray) -> None:
@@ -95,8 +108,14 @@ def _same_shape(a: np.ndarray, b: np.ndarray) -> None:
 def mse(original: np.ndarray, enhanced: np.ndarray) -> float:
     """Mean squared error over all pixels and channels, 0-255 scale."""
     _same_shape(original, enhanced)
-    a, b = _rgb255(original), _rgb255(enhanced)
-    return float(cv2.norm(a, b, cv2.NORM_L2SQR)) / a.size
+    a, b = _colour(original), _colour(enhanced)
+    if a.dtype != b.dtype:
+        a = a.astype(np.float64) * _scale255(a)
+        b = b.astype(np.float64) * _scale255(b)
+        return float(((a - b) ** 2).mean())
+    if a.dtype == np.uint8:
+        return float(K.sum_sq_diff8(a, b)) / a.size
+    return float(K.sum_sq_diff(a, b, _scale255(a))) / a.size
 
 
 def psnr(original: np.ndarray, enhanced: np.ndarray) -> float:
@@ -127,8 +146,8 @@ def _ratio(ce: float, co: float) -> float:
 
 # MATLAB's kernel is [1 2 1; 0 0 0; -1 -2 -1] / 8 on grey values in [0, 1].  The same
 # test is run on the integer grey levels with the unscaled kernel, so every sum is
-# exact and ties on plateaus are real ties: b_int = (8 x 255)^2 b.
-_SOBEL_Y = np.array([[1, 2, 1], [0, 0, 0], [-1, -2, -1]], dtype=np.float32)
+# exact and ties on plateaus are real ties: b_int = (8 x 255)^2 b, and b_int > c with
+# integer b_int is b_int > floor(c).
 _SOBEL_SCALE = 8.0 * 255.0
 
 
@@ -143,27 +162,18 @@ def sobel_edges(image: np.ndarray, threshold: float = 0.02, thinning: bool = Tru
     neighbour and at least the next, so a step edge gives one line of pixels
     (second paper; algorithms.md, section 5).
     """
-    g = grey8(image).astype(np.float32)
-    by = cv2.filter2D(g, cv2.CV_32F, _SOBEL_Y, borderType=cv2.BORDER_REPLICATE)
-    bx = cv2.filter2D(g, cv2.CV_32F, np.ascontiguousarray(_SOBEL_Y.T), borderType=cv2.BORDER_REPLICATE)
-    b = bx * bx + by * by
-    e = b > np.float32((threshold * _SOBEL_SCALE) ** 2)
-    if not thinning:
-        return e
-    p = np.pad(b, 1, mode="edge")
-    left, right = p[1:-1, :-2], p[1:-1, 2:]
-    up, down = p[:-2, 1:-1], p[2:, 1:-1]
-    ax, ay = np.abs(bx), np.abs(by)
-    along_x = (ax >= ay) & (b > left) & (b >= right)
-    along_y = (ay >= ax) & (b > up) & (b >= down)
-    return e & (along_x | along_y)
+    g = grey8(image)
+    out = np.empty(g.shape, np.uint8)
+    K.sobel_thin(g, int(math.floor((threshold * _SOBEL_SCALE) ** 2)), bool(thinning), out)
+    return out.astype(bool)
 
 
 def edge_stats(image: np.ndarray, threshold: float = 0.02) -> tuple[int, float]:
     """``(edge pixel count, edge density)`` of :func:`sobel_edges`."""
-    e = sobel_edges(image, threshold)
-    n = int(np.count_nonzero(e))
-    return n, n / e.size
+    g = grey8(image)
+    out = np.empty(g.shape, np.uint8)
+    n = int(K.sobel_thin(g, int(math.floor((threshold * _SOBEL_SCALE) ** 2)), True, out))
+    return n, n / g.size
 
 
 # ---------------------------------------------------------------- together
@@ -172,9 +182,9 @@ def edge_stats(image: np.ndarray, threshold: float = 0.02) -> tuple[int, float]:
 def image_metrics(image: np.ndarray, edges: bool = True) -> dict[str, float]:
     """The per-image metrics: entropy, sd, fuzziness, colorfulness, mean,
     and (with ``edges``) edge_count and edge_density."""
-    h = grey_histogram(image)
+    h, cm = _stats(image)
     out = {"entropy": entropy(h), "sd": sd(h), "mean": mean_grey(h), "fuzziness": fuzziness(h),
-           "colorfulness": colorfulness(image)}
+           "colorfulness": cm}
     if edges:
         out["edge_count"], out["edge_density"] = edge_stats(image)
     return out

@@ -123,11 +123,25 @@ def grey8(image: np.ndarray) -> np.ndarray:
 
     Accepts any supported dtype; alpha is ignored.
     """
+    from .. import kernels as K
+
     check_image(image)
     colour, _ = split_alpha(image)
-    f = to_float(colour)
-    y = luminance(f)
-    return from_float(y, np.uint8, y.shape)
+    if colour.ndim == 3 and colour.shape[2] == 1:
+        colour = colour[..., 0]
+    scale = 255.0 / _SCALE.get(colour.dtype, 1.0)
+    if colour.ndim == 2:
+        if colour.dtype == np.uint8:
+            return colour.copy()
+        out = np.empty(colour.shape, np.uint8)
+        K.levels8_plane(np.ascontiguousarray(colour, dtype=np.float32), np.float32(scale), out)
+        return out
+    out = np.empty(colour.shape[:2], np.uint8)
+    if colour.dtype == np.uint8:
+        K.grey_plane8(np.ascontiguousarray(colour), out)
+    else:
+        K.grey_plane(np.ascontiguousarray(colour), scale, out)
+    return out
 
 
 def rgb8(image: np.ndarray) -> np.ndarray:

@@ -15,7 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from .colour import check_image, from_float, merge_alpha, rgb_to_yiq, split_alpha, to_float, yiq_to_rgb
+from .. import kernels as K
+from .colour import _SCALE, check_image, luminance, merge_alpha, split_alpha, to_float
+from .steps import bilateral8, from_levels8
 from .registry import LUMA, METHODS, STEPS, Step
 
 
@@ -121,25 +123,69 @@ def resolve(method: str | Pipeline, **params: Any) -> Pipeline:
 
 def run(image: np.ndarray, pipeline: Pipeline) -> np.ndarray:
     """Apply a pipeline to an image array; a new array of the same shape and
-    dtype comes back."""
+    dtype comes back.
+
+    The image is converted to float32 once.  A run of luminance steps works
+    on Y alone; when a colour step follows (or at the end) the change of Y is
+    put back into RGB with I and Q kept and MATLAB's gamut handling
+    (``kernels.apply_luma``).  Luminance planes of 256 levels (what CLAHE and
+    HE return) stay 8-bit until a step needs floats.  The result is quantised
+    once; when the last step is the bilateral filter and the image is 8-bit,
+    the filter runs on the quantised image (OpenCV's 8-bit kernel).
+    """
     check_image(image)
     colour, alpha = split_alpha(image)
-    f = to_float(colour)
-    is_colour = f.ndim == 3
-    yiq = None  # when set, the image is held as YIQ and ``f`` is stale
-    for call in pipeline:
-        domain = call.step.domain_for(call.values)
-        if not is_colour:
-            f = call.step.call(f, call.values).astype(np.float32, copy=False)
-        elif domain == LUMA:
-            if yiq is None:
-                yiq = rgb_to_yiq(f)
-            yiq[..., 0] = call.step.call(np.ascontiguousarray(yiq[..., 0]), call.values)
-        else:
-            if yiq is not None:
-                f, yiq = yiq_to_rgb(yiq), None
-            f = call.step.call(f, call.values).astype(np.float32, copy=False)
-    if yiq is not None:
-        f = yiq_to_rgb(yiq)
-    out = from_float(f, colour.dtype, colour.shape)
+    calls = list(pipeline)
+    last8 = None
+    if (colour.dtype == np.uint8 and calls and calls[-1].step.name == "bilateral"
+            and calls[-1].step.domain_for(calls[-1].values) != LUMA):
+        last8 = calls.pop()
+    if colour.ndim == 2 or colour.shape[2] == 1:
+        f = to_float(colour)
+        for call in calls:
+            f = call.step.call(f, call.values)
+        out = _quantise(f, colour.dtype)
+    else:
+        f = np.empty(colour.shape, np.float32)
+        y = np.empty(colour.shape[:2], np.float32)
+        K.to_float_luma(np.ascontiguousarray(colour), np.float32(1.0 / _SCALE.get(colour.dtype, 1.0)), f, y)
+        y_old = y  # f and y are this function's own buffers from here on
+        for call in calls:
+            if call.step.domain_for(call.values) == LUMA:
+                if y is None:
+                    y_old = y = luminance(f)
+                y = call.step.call(y, call.values)
+            else:
+                if y is not None and y is not y_old:
+                    _put_luma(f, y_old, y)
+                y_old = y = None
+                if call.step.name == "autocontrast":
+                    f = call.step.call(f, {**call.values, "_inplace": True})
+                else:
+                    f = call.step.call(f, call.values)
+        if y is not None and y is not y_old:
+            _put_luma(f, y_old, y)
+        out = _quantise(f, colour.dtype)
+    if last8 is not None:
+        out = bilateral8(out, **{k: v for k, v in last8.values.items() if k != "on"})
+    if len(colour.shape) == 3 and out.ndim == 2:
+        out = out[..., None]
     return merge_alpha(out, alpha)
+
+
+def _put_luma(rgb: np.ndarray, y_old: np.ndarray, y_new: np.ndarray) -> None:
+    scale = np.float32(1.0 / 255.0) if y_new.dtype == np.uint8 else np.float32(1.0)
+    K.apply_luma(rgb, y_old, np.ascontiguousarray(y_new), scale)
+
+
+def _quantise(f: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    dtype = np.dtype(dtype)
+    if f.dtype == np.uint8:  # a plane of 256 levels
+        if dtype == np.uint8:
+            return f
+        f = from_levels8(f)
+    if dtype == np.float32:
+        return np.clip(f, 0.0, 1.0).astype(np.float32, copy=False)
+    out = np.empty(f.shape, dtype)
+    K.quantise(np.ascontiguousarray(f, dtype=np.float32), np.float32(255.0 if dtype == np.uint8 else 65535.0), out)
+    return out

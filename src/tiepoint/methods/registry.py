@@ -84,6 +84,8 @@ def _params(func: Callable, helps: dict[str, str], kinds: dict[str, type] | None
             choices: dict[str, tuple[str, ...]] | None = None) -> tuple[Param, ...]:
     out = []
     for p in list(inspect.signature(func).parameters.values())[1:]:
+        if p.name.startswith("_"):
+            continue
         kind = (kinds or {}).get(p.name) or (type(p.default) if p.default is not None else float)
         out.append(Param(p.name, p.default, kind, helps.get(p.name, ""), (choices or {}).get(p.name, ())))
     return tuple(out)

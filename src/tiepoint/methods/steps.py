@@ -15,33 +15,46 @@ import math
 import cv2
 import numpy as np
 
+from .. import kernels as K
 from .colour import LUMA_WEIGHTS
 
-_HIST_BINS = 65536
+_HIST_BINS = 4096
 
 
-def _percentiles(plane: np.ndarray, fractions: tuple[float, ...]) -> list[float]:
-    """Values at the given fractions (0-1) of the sorted pixels of a float32
-    plane in [0, 1], from a 65536-bin histogram (no sort; the error is below
-    1.6e-5, a tenth of a 16-bit level)."""
-    hist = cv2.calcHist([plane], [0], None, [_HIST_BINS], [0.0, 1.0 + 1e-6]).ravel()
+def _hist_percentiles(hist: np.ndarray, fractions: tuple[float, ...]) -> list[float]:
+    """Values at the given fractions (0-1) of the sorted pixels from a
+    histogram of ``len(hist)`` bins over [0, 1] (no sort; with 4096 bins
+    the error is below 1.3e-4, a thirtieth of an 8-bit level)."""
+    bins = hist.shape[0]
     cdf = np.cumsum(hist, dtype=np.float64)
     total = cdf[-1]
     out = []
     for f in fractions:
         # the pixel of 0-based rank f (N - 1) in sorted order: 0 is the minimum, 1 the maximum
         idx = int(np.searchsorted(cdf, f * (total - 1), side="right"))
-        idx = min(max(idx, 0), _HIST_BINS - 1)
-        out.append((idx + 0.5) * (1.0 + 1e-6) / _HIST_BINS)
+        out.append((min(max(idx, 0), bins - 1) + 0.5) / bins)
     return out
 
 
-def _levels8(y: np.ndarray) -> np.ndarray:
-    """A [0, 1] plane as 256 integer levels (uint8), rounding half up."""
-    q = y * np.float32(255.0)
-    q += np.float32(0.5)
-    np.clip(q, 0.0, 255.0, out=q)
-    return q.astype(np.uint8)
+def _percentiles(plane: np.ndarray, fractions: tuple[float, ...]) -> list[float]:
+    return _hist_percentiles(K.channel_histograms(plane[..., None], _HIST_BINS)[0], fractions)
+
+
+def to_levels8(y: np.ndarray) -> np.ndarray:
+    """A [0, 1] plane as 256 integer levels (uint8, rounding half up); a
+    uint8 plane is already levels and is returned as it is."""
+    if y.dtype == np.uint8:
+        return y
+    out = np.empty(y.shape, np.uint8)
+    K.levels8_plane(np.ascontiguousarray(y, dtype=np.float32), np.float32(255.0), out)
+    return out
+
+
+def from_levels8(y: np.ndarray) -> np.ndarray:
+    """uint8 levels back to a float32 plane in [0, 1] (float planes pass)."""
+    if y.dtype != np.uint8:
+        return y
+    return cv2.multiply(y, 1.0 / 255.0, dtype=cv2.CV_32F)
 
 
 # ---------------------------------------------------------------- luminance
@@ -57,10 +70,12 @@ def sigmoid(y: np.ndarray, form: str = "printed", k: float = 0.5) -> np.ndarray:
     ``S(x) = 1 / (1 + ((1 - x) / x)^k)`` (k = 0.5 an inverse S, k = 2 a true
     S).  Both are written so that x = 0 never divides by zero.
     """
-    x = np.clip(y, 0.0, 1.0)
+    y = from_levels8(y)
     if form == "printed":
-        r = np.sqrt(x)
-        return r / (r + (1.0 - x))
+        out = np.empty(y.shape, np.float32)
+        K.sigmoid_printed(np.ascontiguousarray(y, dtype=np.float32), out)
+        return out
+    x = np.clip(y, 0.0, 1.0)
     if form == "logit":
         if k <= 0:
             raise ValueError("sigmoid k must be positive")
@@ -117,20 +132,20 @@ def clahe(y: np.ndarray, clip: float | None = None, tiles: int = 8, tile_px: int
     :func:`clahe_clip` for the three clip spellings (OpenCV's is the default
     meaning, 4.0 the default value).  ``stretch=True`` adds the second paper's
     final linear contrast stretch (:func:`linear_stretch`, min to max).
+    The result is a plane of 256 levels (uint8) unless ``stretch`` is set;
+    the pipeline converts it where a later step needs floats.
     """
     limit = clahe_clip(clip, clip_matlab, clip_skimage)
     grid = _tile_grid(y.shape, int(tiles), int(tile_px) if tile_px else None)
     op = cv2.createCLAHE(clipLimit=limit, tileGridSize=grid)
-    out = op.apply(_levels8(y)).astype(np.float32) * np.float32(1.0 / 255.0)
-    if stretch:
-        out = linear_stretch(out)
-    return out
+    out = op.apply(to_levels8(y))
+    return linear_stretch(out) if stretch else out
 
 
 def he(y: np.ndarray) -> np.ndarray:
     """Global histogram equalisation of the luminance, 256 bins
-    (algorithms.md, section 2)."""
-    return cv2.equalizeHist(_levels8(y)).astype(np.float32) * np.float32(1.0 / 255.0)
+    (algorithms.md, section 2); a plane of 256 levels (uint8) comes back."""
+    return cv2.equalizeHist(to_levels8(y))
 
 
 def linear_stretch(y: np.ndarray, low: float = 0.0, high: float = 100.0) -> np.ndarray:
@@ -139,6 +154,7 @@ def linear_stretch(y: np.ndarray, low: float = 0.0, high: float = 100.0) -> np.n
     paper's final step after CLAHE."""
     if not 0.0 <= low < high <= 100.0:
         raise ValueError("stretch needs 0 <= low < high <= 100")
+    y = from_levels8(y)
     lo, hi = _percentiles(y, (low / 100.0, high / 100.0))
     if low == 0.0:
         lo = float(y.min())
@@ -154,13 +170,13 @@ def gamma(x: np.ndarray, g: float = 1.0) -> np.ndarray:
     """Power law ``x ** g`` (g < 1 brightens)."""
     if g <= 0:
         raise ValueError("gamma g must be positive")
-    return np.power(np.clip(x, 0.0, 1.0), np.float32(g))
+    return np.power(np.clip(from_levels8(x), 0.0, 1.0), np.float32(g))
 
 
 # -------------------------------------------------------------------- colour
 
 
-def autocontrast(img: np.ndarray, low: float = 0.8, high: float = 99.2) -> np.ndarray:
+def autocontrast(img: np.ndarray, low: float = 0.8, high: float = 99.2, _inplace: bool = False) -> np.ndarray:
     """Automatic colour contrast stretch (AMCE stage 2; MATLAB ``autocontrast``).
 
     Per channel, the values at the ``low`` and ``high`` percent points of the
@@ -168,21 +184,24 @@ def autocontrast(img: np.ndarray, low: float = 0.8, high: float = 99.2) -> np.nd
     ``Ymin = Y(vmin_R, vmin_G, vmin_B)`` and ``Ymax`` likewise, and every
     channel is mapped by the same ``(x - Ymin) / (Ymax - Ymin)``, clipped to
     [0, 1]: one map for all channels keeps the hue (algorithms.md, section 2).
-    Percentiles come from histograms, not sorts.
+    Percentiles come from histograms, not sorts.  (``_inplace`` lets the
+    pipeline reuse its own buffer.)
     """
     if not 0.0 <= low < high <= 100.0:
         raise ValueError("autocontrast needs 0 <= low < high <= 100")
     fr = (low / 100.0, high / 100.0)
+    img = np.ascontiguousarray(from_levels8(img), dtype=np.float32)
+    hists = K.channel_histograms(img if img.ndim == 3 else img[..., None], _HIST_BINS)
+    vals = np.array([_hist_percentiles(h, fr) for h in hists])
     if img.ndim == 2:
-        ymin, ymax = _percentiles(img, fr)
+        ymin, ymax = vals[0]
     else:
-        vals = np.array([_percentiles(np.ascontiguousarray(img[..., c]), fr) for c in range(3)])
         ymin = float(LUMA_WEIGHTS @ vals[:, 0])
         ymax = float(LUMA_WEIGHTS @ vals[:, 1])
-    if ymax - ymin <= 1e-7:
-        return img.copy()
-    out = (img - np.float32(ymin)) * np.float32(1.0 / (ymax - ymin))
-    return np.clip(out, 0.0, 1.0, out=out)
+    out = img if _inplace else img.copy()
+    if ymax - ymin > 1e-7:
+        K.affine_clip(out, np.float32(ymin), np.float32(1.0 / (ymax - ymin)))
+    return out
 
 
 def bilateral(img: np.ndarray, sigma_color: float = 0.1, sigma_space: float = 1.0,
@@ -195,5 +214,16 @@ def bilateral(img: np.ndarray, sigma_color: float = 0.1, sigma_space: float = 1.
     """
     if diameter < 1 or sigma_color <= 0 or sigma_space <= 0:
         raise ValueError("bilateral needs diameter >= 1 and positive sigmas")
+    img = from_levels8(img)
     return cv2.bilateralFilter(np.ascontiguousarray(img), int(diameter), float(sigma_color),
                                float(sigma_space), borderType=cv2.BORDER_REFLECT)
+
+
+def bilateral8(img8: np.ndarray, sigma_color: float = 0.1, sigma_space: float = 1.0,
+               diameter: int = 5) -> np.ndarray:
+    """:func:`bilateral` on an 8-bit image with the range sigma on [0, 1]
+    scaled to 0-255 (OpenCV's 8-bit kernel, about three times faster than the
+    float one; the pipeline uses it when the filter is the last step of an
+    8-bit image, where it differs from the float filter by at most one level)."""
+    return cv2.bilateralFilter(img8, int(diameter), float(sigma_color) * 255.0, float(sigma_space),
+                               borderType=cv2.BORDER_REFLECT)

@@ -1,0 +1,280 @@
+"""Fused per-pixel kernels (Numba), the hot loops of the methods and metrics.
+
+Each kernel is the loop form of a formula stated elsewhere with its source
+(``methods/colour.py``, ``methods/steps.py``, ``metrics.py``); fusing several
+array passes into one keeps a 20-megapixel frame in a few passes over memory.
+Pure functions of arrays; compiled once and cached on disk.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+_JIT = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
+
+WR, WG, WB = 0.298936, 0.587043, 0.114021  # Y of YIQ (MATLAB rgb2ntsc)
+# first column of the YIQ -> RGB matrix: how a change of Y moves R, G and B
+_C = np.linalg.inv(np.array([[WR, WG, WB], [0.595946, -0.274389, -0.321557],
+                             [0.211497, -0.522911, 0.311413]]))[:, 0]
+CR, CG, CB = np.float32(_C[0]), np.float32(_C[1]), np.float32(_C[2])
+_F0, _F1 = np.float32(0.0), np.float32(1.0)
+# Y weights as integers over 10^6: exact Y of 8-bit values, rounded half up
+IWR, IWG, IWB = 298936, 587043, 114021
+
+
+@nb.njit(**_JIT)
+def to_float_luma(img, scale, rgb, y):
+    """One pass: an RGB image of any dtype to float32 RGB in [0, 1]
+    (``rgb``) and its Y of YIQ (``y``)."""
+    h, w, _ = img.shape
+    wr, wg, wb = np.float32(WR), np.float32(WG), np.float32(WB)
+    for i in range(h):
+        for j in range(w):
+            r = min(max(np.float32(img[i, j, 0]) * scale, _F0), _F1)
+            g = min(max(np.float32(img[i, j, 1]) * scale, _F0), _F1)
+            b = min(max(np.float32(img[i, j, 2]) * scale, _F0), _F1)
+            rgb[i, j, 0] = r
+            rgb[i, j, 1] = g
+            rgb[i, j, 2] = b
+            y[i, j] = wr * r + wg * g + wb * b
+
+
+@nb.njit(**_JIT)
+def apply_luma(rgb, y_old, y_new, new_scale):
+    """In place: RGB of a pixel whose Y changed from ``y_old`` to ``y_new``
+    with I and Q kept (``rgb += c (y_new new_scale - y_old)``, c the first column of
+    the YIQ inverse), then MATLAB ``ntsc2rgb`` gamut handling: negatives to
+    0, a pixel above 1 divided by its maximum."""
+    h, w = y_old.shape
+    for i in range(h):
+        for j in range(w):
+            d = np.float32(y_new[i, j]) * new_scale - y_old[i, j]
+            r = max(rgb[i, j, 0] + CR * d, _F0)
+            g = max(rgb[i, j, 1] + CG * d, _F0)
+            b = max(rgb[i, j, 2] + CB * d, _F0)
+            m = max(r, max(g, b))
+            if m > _F1:
+                r /= m
+                g /= m
+                b /= m
+            rgb[i, j, 0] = r
+            rgb[i, j, 1] = g
+            rgb[i, j, 2] = b
+
+
+@nb.njit(**_JIT)
+def levels8_plane(y, scale, out):
+    """``round_half_up(y * scale)`` clipped to 0-255, into uint8 ``out``."""
+    fy = y.reshape(-1)
+    fo = out.reshape(-1)
+    for i in range(fy.size):
+        v = fy[i] * scale + 0.5
+        fo[i] = 0 if v < 0.0 else (255 if v >= 255.0 else np.uint8(v))
+
+
+@nb.njit(**_JIT)
+def sigmoid_printed(y, out):
+    """``S(x) = sqrt(x) / (sqrt(x) + 1 - x)`` (first paper, Eq. 2 as printed)."""
+    fy = y.reshape(-1)
+    fo = out.reshape(-1)
+    for i in range(fy.size):
+        x = min(max(fy[i], np.float32(0.0)), np.float32(1.0))
+        r = np.sqrt(x)
+        fo[i] = r / (r + (np.float32(1.0) - x))
+
+
+@nb.njit(**_JIT)
+def channel_histograms(img, bins):
+    """Histograms of ``bins`` bins over [0, 1] for each channel of a float32
+    HxWxC image, in one pass (for the auto-contrast percentiles)."""
+    h, w, c = img.shape
+    hist = np.zeros((c, bins), np.int32)
+    top = bins - 1
+    for i in range(h):
+        for j in range(w):
+            for k in range(c):
+                v = img[i, j, k]
+                b = int(v * bins)
+                b = 0 if b < 0 else (top if b > top else b)
+                hist[k, b] += 1
+    return hist
+
+
+@nb.njit(**_JIT)
+def affine_clip(img, lo, gain):
+    """In place: ``clip((x - lo) gain, 0, 1)`` on every sample."""
+    flat = img.reshape(-1)
+    for i in range(flat.size):
+        flat[i] = min(max((flat[i] - lo) * gain, _F0), _F1)
+
+
+@nb.njit(**_JIT)
+def quantise(img, scale, out):
+    """``round_half_up(clip(x, 0, 1) scale)`` into an integer array."""
+    flat = img.reshape(-1)
+    o = out.reshape(-1)
+    for i in range(flat.size):
+        v = flat[i]
+        v = 0.0 if v < 0.0 else (1.0 if v > 1.0 else v)
+        o[i] = v * scale + 0.5
+
+
+@nb.njit(**_JIT)
+def colour_stats(img, scale):
+    """One pass over an RGB image (any dtype, ``scale`` to the 0-255 range):
+    the 256-bin histogram of the grey image (Y of YIQ rounded half up) and
+    the sums for colourfulness (Hasler and Suesstrunk 2003): sum rg, rg^2,
+    yb, yb^2 with rg = R - G and yb = (R + G)/2 - B."""
+    h, w, _ = img.shape
+    hist = np.zeros(256, np.int64)
+    s_rg = 0.0
+    s_rg2 = 0.0
+    s_yb = 0.0
+    s_yb2 = 0.0
+    for i in range(h):
+        for j in range(w):
+            r = img[i, j, 0] * scale
+            g = img[i, j, 1] * scale
+            b = img[i, j, 2] * scale
+            y = WR * r + WG * g + WB * b + 0.5
+            k = 0 if y < 0.0 else (255 if y >= 255.0 else int(y))
+            hist[k] += 1
+            rg = r - g
+            yb = 0.5 * (r + g) - b
+            s_rg += rg
+            s_rg2 += rg * rg
+            s_yb += yb
+            s_yb2 += yb * yb
+    return hist, s_rg, s_rg2, s_yb, s_yb2
+
+
+@nb.njit(**_JIT)
+def colour_stats8(img):
+    """:func:`colour_stats` for uint8 RGB in exact integer arithmetic
+    (Y = (298936 R + 587043 G + 114021 B) / 10^6 rounded half up; 2 yb)."""
+    h, w, _ = img.shape
+    hist = np.zeros(256, np.int64)
+    s_rg = 0
+    s_rg2 = 0
+    s_yb = 0
+    s_yb2 = 0
+    for i in range(h):
+        for j in range(w):
+            r = np.int64(img[i, j, 0])
+            g = np.int64(img[i, j, 1])
+            b = np.int64(img[i, j, 2])
+            hist[(IWR * r + IWG * g + IWB * b + 500000) // 1000000] += 1
+            rg = r - g
+            yb2 = r + g - 2 * b
+            s_rg += rg
+            s_rg2 += rg * rg
+            s_yb += yb2
+            s_yb2 += yb2 * yb2
+    return hist, float(s_rg), float(s_rg2), 0.5 * s_yb, 0.25 * s_yb2
+
+
+@nb.njit(**_JIT)
+def sum_sq_diff8(a, b):
+    """Exact sum of squared differences of two uint8 arrays."""
+    fa = a.reshape(-1)
+    fb = b.reshape(-1)
+    s = 0
+    for i in range(fa.size):
+        d = np.int64(fa[i]) - np.int64(fb[i])
+        s += d * d
+    return s
+
+
+@nb.njit(**_JIT)
+def grey_plane8(img, out):
+    h, w, _ = img.shape
+    for i in range(h):
+        for j in range(w):
+            out[i, j] = (IWR * np.int64(img[i, j, 0]) + IWG * np.int64(img[i, j, 1])
+                         + IWB * np.int64(img[i, j, 2]) + 500000) // 1000000
+
+
+@nb.njit(**_JIT)
+def grey_plane(img, scale, out):
+    """The metrics' grey image: Y of YIQ of 0-255 values, rounded half up."""
+    h, w, _ = img.shape
+    for i in range(h):
+        for j in range(w):
+            y = WR * img[i, j, 0] * scale + WG * img[i, j, 1] * scale + WB * img[i, j, 2] * scale + 0.5
+            out[i, j] = 0 if y < 0.0 else (255 if y >= 255.0 else np.uint8(y))
+
+
+@nb.njit(**_JIT)
+def sum_sq_diff(a, b, scale):
+    """Sum of squared differences of two same-shape arrays on the 0-255 scale."""
+    fa = a.reshape(-1)
+    fb = b.reshape(-1)
+    s = 0.0
+    for i in range(fa.size):
+        d = (np.float64(fa[i]) - np.float64(fb[i])) * scale
+        s += d * d
+    return s
+
+
+@nb.njit(**_JIT)
+def _sobel_row(g, i, bb, bx2, by2):
+    """b, bx^2 and by^2 of row ``i`` (integer arithmetic, replicated borders)."""
+    h, w = g.shape
+    r0 = g[max(i - 1, 0)]
+    r1 = g[i]
+    r2 = g[min(i + 1, h - 1)]
+    for j in range(w):
+        j0 = j - 1 if j > 0 else 0
+        j2 = j + 1 if j < w - 1 else w - 1
+        gx = (np.int32(r0[j0]) + 2 * np.int32(r1[j0]) + np.int32(r2[j0])) - \
+             (np.int32(r0[j2]) + 2 * np.int32(r1[j2]) + np.int32(r2[j2]))
+        gy = (np.int32(r0[j0]) + 2 * np.int32(r0[j]) + np.int32(r0[j2])) - \
+             (np.int32(r2[j0]) + 2 * np.int32(r2[j]) + np.int32(r2[j2]))
+        bx2[j] = gx * gx
+        by2[j] = gy * gy
+        bb[j] = gx * gx + gy * gy
+
+
+@nb.njit(**_JIT)
+def sobel_thin(g, cutoff, thinning, out):
+    """MATLAB ``edge(I, 'sobel', t)`` on integer grey levels ``g`` (uint8):
+    Sobel sums with the unscaled kernel and replicated borders, candidates
+    where ``b = bx^2 + by^2 > cutoff``, thinning to local maxima of b along x
+    (where ``|bx| >= |by|``: strictly above the left neighbour, at least the
+    right one) or along y (likewise up and down).  Writes the edge map into
+    ``out`` (uint8 0/1) and returns the count.  Integer sums are exact, so
+    ties on plateaus are real ties."""
+    h, w = g.shape
+    bb = np.zeros((3, w), np.int32)
+    bx2 = np.zeros((3, w), np.int32)
+    by2 = np.zeros((3, w), np.int32)
+    _sobel_row(g, 0, bb[1], bx2[1], by2[1])
+    bb[0, :] = bb[1, :]
+    count = 0
+    for i in range(h):
+        cur = (i + 1) % 3
+        prev = i % 3
+        nxt = (i + 2) % 3
+        if i + 1 < h:
+            _sobel_row(g, i + 1, bb[nxt], bx2[nxt], by2[nxt])
+        else:
+            bb[nxt, :] = bb[cur, :]
+        bc = bb[cur]
+        bp = bb[prev]
+        bn = bb[nxt]
+        xc = bx2[cur]
+        yc = by2[cur]
+        orow = out[i]
+        for j in range(w):
+            b = bc[j]
+            e = b > cutoff
+            if e and thinning:
+                left = bc[j - 1] if j > 0 else b
+                right = bc[j + 1] if j < w - 1 else b
+                e = ((xc[j] >= yc[j]) and b > left and b >= right) or \
+                    ((yc[j] >= xc[j]) and b > bp[j] and b >= bn[j])
+            orow[j] = 1 if e else 0
+            if e:
+                count += 1
+    return count
