@@ -222,10 +222,12 @@ def _rotations(rec: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
 
 
 def pose_errors(rec: pycolmap.Reconstruction, reference: pycolmap.Reconstruction) -> dict[str, Any] | None:
-    """Camera position and rotation errors after a similarity alignment of
-    the model's camera centres onto the reference's (common image names,
-    at least three).  Positions are in reference units and as a percentage
-    of the reference cameras' spread (RMS distance to their centroid)."""
+    """Camera position and rotation errors against a reference model (common
+    image names, at least three).  Positions: after a robust similarity
+    alignment of the camera centres, in reference units and as a percentage
+    of the reference cameras' spread (RMS distance to their centroid).
+    Rotations: after the best rotation of the model's orientations onto the
+    reference's, in degrees."""
     src, ref = camera_centres(rec), camera_centres(reference)
     common = sorted(set(src) & set(ref))
     if len(common) < 3:
@@ -233,6 +235,18 @@ def pose_errors(rec: pycolmap.Reconstruction, reference: pycolmap.Reconstruction
     a = np.array([src[n] for n in common])
     b = np.array([ref[n] for n in common])
     spread = float(np.sqrt(((b - b.mean(0)) ** 2).sum(1).mean()))
+    # rotations: the world rotation that best maps the model's camera orientations onto the
+    # reference's (chordal L2 mean of R_ref^T R_src), then each camera's residual angle.  The
+    # centres alone leave the rotation about a line of cameras poorly fixed.
+    rs, rr = _rotations(rec), _rotations(reference)
+    u, _, vt = np.linalg.svd(sum(rr[n].T @ rs[n] for n in common))
+    r_align = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+    rot = []
+    for n in common:
+        c = (np.trace(rr[n].T @ rs[n] @ r_align.T) - 1.0) / 2.0
+        rot.append(math.degrees(math.acos(min(1.0, max(-1.0, c)))))
+    # positions: a robust similarity from the centres; where the centres are degenerate (on a
+    # line), the rotation above with the least-squares scale and shift
     ro = pycolmap.RANSACOptions()
     ro.max_error = max(0.05 * spread, 1e-9)
     ro.random_seed = 0
@@ -242,18 +256,15 @@ def pose_errors(rec: pycolmap.Reconstruction, reference: pycolmap.Reconstruction
         sim = found.get("tgt_from_src") if isinstance(found, dict) else found
     if sim is None:
         sim = pycolmap.estimate_sim3d(a, b)
-    if sim is None:
-        return None
-    m = np.asarray(sim.matrix())
-    moved = (m[:, :3] @ a.T).T + m[:, 3]
+    if sim is not None:
+        m = np.asarray(sim.matrix())
+        moved = (m[:, :3] @ a.T).T + m[:, 3]
+    else:
+        ar = a @ r_align.T
+        da, db = ar - ar.mean(0), b - b.mean(0)
+        scale = float((da * db).sum() / max((da * da).sum(), 1e-300))
+        moved = scale * da + b.mean(0)
     pos = np.linalg.norm(moved - b, axis=1)
-    r_sim = np.asarray(sim.rotation.matrix())
-    rs, rr = _rotations(rec), _rotations(reference)
-    rot = []
-    for n in common:
-        r_new = rs[n] @ r_sim.T
-        c = (np.trace(rr[n].T @ r_new) - 1.0) / 2.0
-        rot.append(math.degrees(math.acos(min(1.0, max(-1.0, c)))))
     return {"images": len(common), "position_median": float(np.median(pos)), "position_mean": float(pos.mean()),
             "position_max": float(pos.max()), "position_median_pct": 100.0 * float(np.median(pos)) / spread,
             "rotation_median_deg": float(np.median(rot)), "rotation_max_deg": float(max(rot)),
