@@ -26,7 +26,7 @@ def test_enhance_folder_mirrors_and_reports_failures(tmp_path, folder, capsys):
     rc = main(["enhance", str(folder), str(out), "--method", "clahe", "--param", "clip=3"])
     err = capsys.readouterr().err
     assert rc == 1
-    assert "broken.jpg" in err and "2 written, 1 failed" in err
+    assert "broken.jpg" in err and "2 written, 0 up to date, 1 failed" in err
     assert (out / "a.jpg").exists() and (out / "sub dir" / "b ü.png").exists()
     assert read_image(out / "a.jpg").pixels.shape == read_image(folder / "a.jpg").pixels.shape
     assert {p: p.read_bytes() for p in folder.rglob("*") if p.is_file()} == before  # originals untouched
@@ -82,7 +82,7 @@ def test_methods_json(capsys):
     assert {"he", "clahe", "amce", "proposed"} <= {m["name"] for m in reg}
 
 
-@pytest.mark.parametrize("cmd", ["enhance", "metrics", "degrade", "methods", "compare", "demo"])
+@pytest.mark.parametrize("cmd", ["enhance", "frames", "metrics", "degrade", "methods", "compare", "demo"])
 def test_help_has_examples(cmd, capsys):
     with pytest.raises(SystemExit) as e:
         main([cmd, "--help"])

@@ -21,6 +21,12 @@ EXAMPLES = {
   tiepoint enhance survey/ enhanced/ --method clahe --param clip=3 --param tiles=16
   tiepoint enhance frames/ frames-clahe/ --method "clahe clip=2 tiles=8 stretch=true"
   tiepoint enhance dark/ out/ --method "sigmoid, clahe clip=3, autocontrast, bilateral on=luma"
+  tiepoint enhance survey/ enhanced/ --jobs 8 --json        # a second run skips what is up to date
+  tiepoint enhance survey/ enhanced/ --scheduler tcp://10.0.0.5:8786
+""",
+    "frames": """examples:
+  tiepoint frames tunnel.mp4 frames/ --fps 2            # 2 frames a second from 60 fps video
+  tiepoint frames tunnel.mp4 frames/ --every 30 --drop-blurred
 """,
     "metrics": """examples:
   tiepoint metrics IMG_0022.jpg                      # one image
@@ -69,19 +75,45 @@ def _quiet_colmap(verbose: bool) -> None:
 
 
 def cmd_enhance(args: argparse.Namespace) -> int:
-    from .batch import map_images, plan
-    from .methods import resolve, run
+    from .batch import BatchError, run_batch
+    from .methods import resolve
 
     try:
-        pipeline = resolve(args.method, **_params(args.param))
-        pairs = plan(Path(args.input), Path(args.output))
-    except (ValueError, FileNotFoundError) as e:
+        pipeline = str(resolve(args.method, **_params(args.param)))
+    except ValueError as e:
         print(f"tiepoint: {e}", file=sys.stderr)
         return 2
-    print(f"pipeline: {pipeline}", file=sys.stderr)
-    result = map_images(pairs, lambda a: run(a, pipeline), args.quality)
-    print(f"{len(result.done)} written, {len(result.failed)} failed", file=sys.stderr)
-    return 0 if result.ok else 1
+    if not args.json:
+        print(f"pipeline: {pipeline}", file=sys.stderr)
+    try:
+        summary = run_batch(args.input, args.output, pipeline, quality=args.quality, jobs=args.jobs,
+                            scheduler=args.scheduler, verify=args.verify, max_pixels=args.max_pixels,
+                            progress=args.progress)
+    except BatchError as e:
+        print(f"tiepoint: {e}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(summary.todict(), indent=2))
+    print(f"{summary.done} written, {summary.skipped} up to date, {summary.failed} failed "
+          f"in {summary.seconds:.1f} s ({summary.executor})", file=sys.stderr)
+    return 1 if summary.failed else 0
+
+
+def cmd_frames(args: argparse.Namespace) -> int:
+    from .io.video import VideoError, extract_frames
+
+    try:
+        r = extract_frames(args.video, args.output, every=args.every, fps=args.fps,
+                           drop_blurred=args.drop_blurred, blur_ratio=args.blur_ratio, quality=args.quality,
+                           prefix=args.prefix)
+    except VideoError as e:
+        print(f"tiepoint: {e}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(r, indent=2))
+    print(f"{r['written']} frames written ({r['dropped_blurred']} blurred dropped) of {r['read']} read",
+          file=sys.stderr)
+    return 0
 
 
 # ------------------------------------------------------------------ metrics
@@ -363,7 +395,36 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--method", "-m", default="proposed", help="a method name (tiepoint methods) or a pipeline string")
     e.add_argument("--param", "-p", action="append", metavar="KEY=VALUE", help="set a parameter (repeatable)")
     e.add_argument("--quality", type=int, default=95, help="JPEG quality (default %(default)s)")
+    e.add_argument("--jobs", "-j", type=int, default=0, help="local processes (default: one per core)")
+    e.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run on a Dask distributed cluster (tcp://host:8786); needs a shared file system")
+    e.add_argument("--verify", choices=("first", "all", "none"), default="first",
+                   help="which outputs get COLMAP's camera check (what COLMAP infers must equal the "
+                        "original's): the first of each camera (default), all, or none; metadata "
+                        "segments are compared byte for byte on every output")
+    e.add_argument("--max-pixels", type=int, default=200_000_000, help="refuse larger images (default %(default)s)")
+    e.add_argument("--json", action="store_true", help="print a machine-readable summary")
+    e.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                   help="progress bar (default: only on a terminal)")
     e.set_defaults(func=cmd_enhance)
+
+    fr = sub.add_parser("frames", help="extract video frames for SfM", epilog=EXAMPLES["frames"],
+                        formatter_class=fmt, description="Write frames of a video as JPEGs named so that "
+                        "they sort in time order (prefix_000123.jpg, the frame number), every N frames or "
+                        "at a target rate, optionally dropping blurred ones.")
+    fr.add_argument("video")
+    fr.add_argument("output")
+    how = fr.add_mutually_exclusive_group()
+    how.add_argument("--every", type=int, help="keep every Nth frame")
+    how.add_argument("--fps", type=float, help="keep frames at about this rate")
+    fr.add_argument("--drop-blurred", action="store_true",
+                    help="drop frames much less sharp than their neighbours (variance of the Laplacian)")
+    fr.add_argument("--blur-ratio", type=float, default=0.5,
+                    help="drop a frame below this fraction of its neighbours' median sharpness (default %(default)s)")
+    fr.add_argument("--prefix", default="frame", help="file name prefix (default %(default)s)")
+    fr.add_argument("--quality", type=int, default=95)
+    fr.add_argument("--json", action="store_true")
+    fr.set_defaults(func=cmd_frames)
 
     m = sub.add_parser("metrics", help="image quality metrics", epilog=EXAMPLES["metrics"], formatter_class=fmt,
                        description="Entropy, SD, mean, fuzziness, colourfulness and Sobel edges of an image; with "

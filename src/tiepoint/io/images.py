@@ -167,15 +167,17 @@ def _splice_png(encoded: bytes, source: bytes) -> bytes:
 
 
 def _tiff_bytes(pixels: np.ndarray, source: bytes) -> bytes:
-    """TIFF through Pillow where it can keep EXIF and ICC (8-bit), else
-    OpenCV (16-bit colour), which keeps no metadata."""
+    """TIFF through Pillow where it can keep EXIF, XMP and ICC (8-bit and
+    grey), else OpenCV (16-bit colour), which keeps none: the metadata check
+    then refuses an output whose original had any."""
     try:
         with Image.open(io.BytesIO(source)) as src:
             exif = src.getexif()
             icc = src.info.get("icc_profile")
             compression = src.info.get("compression", "raw")
+            xmp = src.tag_v2.get(700) if hasattr(src, "tag_v2") else None
     except Exception:
-        exif, icc, compression = None, None, "raw"
+        exif, icc, compression, xmp = None, None, "raw", None
     if pixels.dtype == np.uint8 or pixels.ndim == 2:
         im = Image.fromarray(pixels)
         buf = io.BytesIO()
@@ -184,6 +186,8 @@ def _tiff_bytes(pixels: np.ndarray, source: bytes) -> bytes:
             kwargs["exif"] = exif
         if icc:
             kwargs["icc_profile"] = icc
+        if xmp:
+            kwargs["tiffinfo"] = {700: xmp}
         im.save(buf, "TIFF", **kwargs)
         return buf.getvalue()
     ok, enc = cv2.imencode(".tif", _to_bgr(pixels))
@@ -215,6 +219,27 @@ def encode_like(source: SourceImage, pixels: np.ndarray, jpeg_quality: int = 95)
     if source.format == "TIFF":
         return _tiff_bytes(pixels, source.raw)
     raise ValueError(f"cannot write format {source.format}")
+
+
+_TIFF_KEEP = (271, 272, 274, 305, 306, 315, 33432)  # make, model, orientation, software, date, artist, copyright
+
+
+def metadata_blocks(data: bytes, fmt: str) -> list:
+    """The metadata a file carries, in a form that compares equal when it
+    was kept: JPEG APPn/COM segments, PNG ancillary chunks, TIFF's EXIF,
+    GPS, ICC and XMP."""
+    if fmt == "JPEG":
+        return jpeg_metadata(data)
+    if fmt == "PNG":
+        return [c for k, c in _png_chunks(data) if k in _PNG_KEEP and k != b"tIME"]
+    with Image.open(io.BytesIO(data)) as im:
+        exif = im.getexif()
+        out = [(t, exif.get(t)) for t in _TIFF_KEEP if t != 305]
+        out.append(sorted(exif.get_ifd(0x8769).items()))
+        out.append(sorted(exif.get_ifd(0x8825).items()))
+        out.append(im.info.get("icc_profile"))
+        out.append(im.tag_v2.get(700) if hasattr(im, "tag_v2") else None)
+    return out
 
 
 def write_atomic(path: str | os.PathLike, data: bytes) -> None:
