@@ -33,3 +33,27 @@ def natural(rng):
     b = 0.3 + 0.2 * (xx > 64)
     img = np.stack([r, g, b], -1) + rng.normal(0, 0.02, (96, 128, 3))
     return (np.clip(img, 0, 1) * 200).astype(np.uint8)
+
+
+@pytest.fixture(scope="session")
+def survey(tmp_path_factory):
+    """The built-in synthetic survey, 4 x 3 images (rendered once per session)."""
+    from tiepoint.experiment.synthetic import SurveySpec, make_survey
+
+    return make_survey(tmp_path_factory.mktemp("survey"), SurveySpec(cols=4, rows=3, seed=7))
+
+
+@pytest.fixture(scope="session")
+def experiment(survey, tmp_path_factory):
+    """One real experiment on the survey: original, CLAHE, one threshold
+    control and the bright renders as reference, against the true poses."""
+    import pycolmap
+
+    from tiepoint.experiment.compare import Experiment, ExperimentOptions
+
+    pycolmap.logging.minloglevel = 2
+    ws = tmp_path_factory.mktemp("ws")
+    opts = ExperimentOptions(methods=["clahe"], thresholds=[0.002], reference_images=survey.bright,
+                             reference_model=survey.truth, jobs=2)
+    doc = Experiment(survey.dark, ws, opts).run(command="pytest")
+    return ws, doc, {v["name"]: v for v in doc["variants"]}

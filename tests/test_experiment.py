@@ -17,20 +17,6 @@ pytestmark = pytest.mark.slow
 pycolmap.logging.minloglevel = 2
 
 
-@pytest.fixture(scope="module")
-def survey(tmp_path_factory):
-    return make_survey(tmp_path_factory.mktemp("survey"), SurveySpec(cols=4, rows=3, seed=7))
-
-
-@pytest.fixture(scope="module")
-def experiment(survey, tmp_path_factory):
-    ws = tmp_path_factory.mktemp("ws")
-    opts = ExperimentOptions(methods=["clahe"], thresholds=[0.002], reference_images=survey.bright,
-                             reference_model=survey.truth, jobs=2)
-    doc = Experiment(survey.dark, ws, opts).run(command="pytest")
-    return ws, doc, {v["name"]: v for v in doc["variants"]}
-
-
 def test_survey_truth(survey):
     assert len(list(survey.bright.iterdir())) == 12 and len(list(survey.dark.iterdir())) == 12
     truth = pycolmap.Reconstruction(survey.truth)

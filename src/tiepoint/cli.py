@@ -48,6 +48,9 @@ EXAMPLES = {
   tiepoint compare copr/images ws-copr --methods proposed --max-image-size 1600 --threshold 0.002 --repeats 3
   tiepoint compare dark/ ws --pipeline mine="sigmoid, clahe clip=3, bilateral on=luma"
 """,
+    "report": """examples:
+  tiepoint report ws-sofa            # writes ws-sofa/report.html
+""",
     "demo": """examples:
   tiepoint demo                  # renders a survey and runs the experiment in ./tiepoint-demo
   tiepoint demo /tmp/demo --images 12
@@ -347,11 +350,25 @@ def cmd_compare(args: argparse.Namespace) -> int:
     _quiet_colmap(args.verbose)
     try:
         opts = _experiment_options(args)
-        doc = Experiment(args.images, args.workspace, opts).run(command=" ".join(["tiepoint"] + sys.argv[1:]))
+        Experiment(args.images, args.workspace, opts).run(command=" ".join(["tiepoint"] + sys.argv[1:]))
     except (ExperimentError, ValueError) as e:
         print(f"tiepoint: {e}", file=sys.stderr)
         return 2
     print(Path(args.workspace, "tables.md").read_text())
+    if not args.no_report:
+        from .report.html import build_report
+
+        print(f"report: {build_report(args.workspace)}", file=sys.stderr)
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from .report.html import build_report
+
+    if not Path(args.workspace, "results.json").is_file():
+        print(f"tiepoint: {args.workspace}: no results.json (run tiepoint compare first)", file=sys.stderr)
+        return 2
+    print(build_report(args.workspace))
     return 0
 
 
@@ -369,11 +386,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
     survey = make_survey(root / "survey", spec)
     opts = ExperimentOptions(methods=["clahe", "proposed"], reference_images=survey.bright,
                              reference_model=survey.truth, jobs=args.jobs, sfm=SfmOptions(seed=args.seed))
-    doc = Experiment(survey.dark, root / "experiment", opts).run(command=" ".join(["tiepoint"] + sys.argv[1:]))
+    Experiment(survey.dark, root / "experiment", opts).run(command=" ".join(["tiepoint"] + sys.argv[1:]))
+    from .report.html import build_report
+
+    report = build_report(root / "experiment")
     print(Path(root, "experiment", "tables.md").read_text())
     print("The 'dark' images are the survey darkened, vignetted and made noisy; 'reference' is the same flight in\n"
           "good light; camera errors are against the true poses the survey was rendered with.\n"
-          f"Everything is in {root}: survey/ (images, truth, gcp_list.txt), experiment/ (models, PLY, results.json).")
+          f"Everything is in {root}: survey/ (images, truth, gcp_list.txt), experiment/ (models, PLY, results.json).\n"
+          f"Open the report in a browser: {report}")
     return 0
 
 
@@ -472,8 +493,15 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--repeats", type=int, default=1, help="mapping runs per variant with seeds seed..seed+N-1")
     c.add_argument("--colours", choices=("original", "enhanced"), default="original",
                    help="point colours of enhanced variants (default: from the original images)")
+    c.add_argument("--no-report", action="store_true", help="skip report.html")
     _add_sfm_options(c)
     c.set_defaults(func=cmd_compare)
+
+    rp = sub.add_parser("report", help="write report.html for an experiment workspace", epilog=EXAMPLES["report"],
+                        formatter_class=fmt, description="One self-contained HTML page (figures embedded, "
+                        "readable offline) from WORKSPACE/results.json and the models and images beside it.")
+    rp.add_argument("workspace")
+    rp.set_defaults(func=cmd_report)
 
     dm = sub.add_parser("demo", help="render the built-in synthetic survey and run the experiment on it",
                         epilog=EXAMPLES["demo"], formatter_class=fmt)

@@ -35,9 +35,9 @@ import numpy as np
 import pycolmap
 
 from .. import __version__
-from ..batch import map_images
-from ..io.images import list_images, write_atomic
+from ..io.images import ImageError, list_images, read_image, write_atomic, write_like
 from ..methods import METHODS, resolve, run
+from ..metrics import metrics
 from ..sfm import reconstruct as R
 from ..sfm.workspace import Variant, Workspace, fingerprint, write_json
 from .results import tables_markdown
@@ -137,6 +137,8 @@ class Experiment:
     # ------------------------------------------------------------- stages
 
     def _enhance(self, v: Variant, spec: VariantSpec) -> tuple[Path, float]:
+        """Enhanced images into the variant's folder (metadata kept), with the
+        image quality metrics of each original/enhanced pair."""
         key = fingerprint(["enhance", __version__, spec.pipeline, self.opts.jpeg_quality, _listing(self.images)])
         if v.done("enhance", key) and v.images.is_dir():
             return v.images, 0.0
@@ -144,14 +146,31 @@ class Experiment:
         if v.images.exists():
             shutil.rmtree(v.images)
         pipeline = resolve(spec.pipeline)
-        pairs = [(self.images / n, v.images / n) for n in self.names]
-        result = map_images(pairs, lambda a: run(a, pipeline), self.opts.jpeg_quality)
-        if result.failed:
-            raise ExperimentError(f"{spec.name}: {len(result.failed)} images failed to enhance; "
-                                  f"first: {result.failed[0][1]}")
+        quality = {}
+        for n in self.names:
+            try:
+                src = read_image(self.images / n)
+                out = run(src.pixels, pipeline)
+                write_like(v.images / n, src, out, self.opts.jpeg_quality)
+            except (ImageError, ValueError, OSError) as e:
+                raise ExperimentError(f"{spec.name}: cannot enhance {self.images / n}: {e}") from None
+            quality[n] = metrics(src.pixels, out)
         dt = time.perf_counter() - t
-        v.record("enhance", key, seconds=dt, pipeline=spec.pipeline)
+        v.record("enhance", key, seconds=dt, pipeline=spec.pipeline, quality=quality)
         return v.images, dt
+
+    def _quality_alone(self, v: Variant, image_dir: Path, names: list[str]) -> dict[str, Any]:
+        key = fingerprint(["quality", __version__, _listing(image_dir)])
+        rec = v.done("quality", key)
+        if rec is None:
+            q = {}
+            for n in names:
+                try:
+                    q[n] = metrics(read_image(image_dir / n).pixels)
+                except (ImageError, ValueError, OSError) as e:
+                    raise ExperimentError(f"{v.name}: cannot read {image_dir / n}: {e}") from None
+            rec = v.record("quality", key, quality=q)
+        return rec["quality"]
 
     def _sfm(self, spec: VariantSpec) -> R.SfmOptions:
         d = self.opts.sfm.todict()
@@ -193,6 +212,12 @@ class Experiment:
             seconds["match"] = dt
             self.log(f"  {spec.name}: {matcher} matching in {dt:.1f} s")
         feats = R.feature_stats(v.database)
+        if spec.kind == "enhanced":
+            quality = v.stages()["enhance"]["quality"]
+        elif spec.kind in ("original", "reference"):
+            quality = self._quality_alone(v, image_dir, names)
+        else:
+            quality = {}
         repeats = []
         for i in range(self.opts.repeats):
             seed = sd["seed"] + i
@@ -233,6 +258,8 @@ class Experiment:
         out["unregistered"] = repeats[0]["unregistered"]
         out["per_model"] = repeats[0]["per_model"]
         out["repeats"] = repeats
+        out["quality"] = quality_summary(quality)
+        out["quality_per_image"] = quality
         out["cameras"] = feats.cameras
         out["keypoints_per_image"] = feats.keypoints_per_image
         out["colmap_seconds"] = colmap_s
@@ -296,6 +323,23 @@ def _run_in_process(job: tuple) -> dict[str, Any]:
     images, root, opts, spec, level = job
     pycolmap.logging.minloglevel = level
     return Experiment(images, root, opts)._announce_and_run(spec)
+
+
+def quality_summary(per_image: dict[str, dict]) -> dict[str, Any]:
+    """Means over the images of the per-image metrics (``metrics()`` dicts);
+    infinite PSNRs (identical images) are left out of the PSNR mean."""
+    if not per_image:
+        return {}
+    out: dict[str, Any] = {}
+    first = next(iter(per_image.values()))
+    for side in ("original", "enhanced"):
+        if side in first:
+            out[side] = {k: float(np.mean([m[side][k] for m in per_image.values()])) for k in first[side]}
+    for k in ("mse", "psnr", "ambe", "cef"):
+        if k in first:
+            vals = [m[k] for m in per_image.values() if isinstance(m[k], (int, float)) and math.isfinite(m[k])]
+            out[k] = float(np.mean(vals)) if vals else math.inf
+    return out
 
 
 def versions() -> dict[str, str]:

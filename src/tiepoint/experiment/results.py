@@ -23,6 +23,8 @@ ROWS = (
 def _fmt(value: Any, fmt: str, spread: float | None = None) -> str:
     if value is None or (isinstance(value, float) and not math.isfinite(value)):
         return "n/a"
+    if isinstance(value, str):
+        return value
     s = fmt.format(value)
     if spread:
         s += " ± " + fmt.format(spread)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +30,23 @@ def fingerprint(obj: Any) -> str:
 
 
 def write_json(path: Path, obj: Any) -> None:
-    write_atomic(path, (json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n").encode())
+    """Strict JSON (readable by browsers): infinity as the string "inf",
+    NaN as null; written atomically."""
+    write_atomic(path, (json.dumps(_strict(obj), indent=2, allow_nan=False, default=_json_default) + "\n").encode())
+
+
+def _strict(o: Any) -> Any:
+    if isinstance(o, float):
+        if math.isnan(o):
+            return None
+        if math.isinf(o):
+            return "inf" if o > 0 else "-inf"
+        return o
+    if isinstance(o, dict):
+        return {k: _strict(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_strict(v) for v in o]
+    return o
 
 
 def _json_default(o: Any) -> Any:

@@ -1,0 +1,104 @@
+"""Figures of the report, drawn with matplotlib (Agg) into PNG bytes.
+
+Pure functions of arrays and numbers; no file I/O besides the bytes they
+return.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+KIND_COLOURS = {"original": "#6b7280", "enhanced": "#2563eb", "control": "#d97706", "sweep": "#fbbf24",
+                "reference": "#059669"}
+
+
+def _png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=96, bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def _num(v: Any) -> float:
+    return float(v) if isinstance(v, (int, float)) and math.isfinite(v) else 0.0
+
+
+def bar_charts(variants: list[dict[str, Any]]) -> bytes:
+    """Registered images, 3D points, tie points, track length and
+    reprojection error per variant, with the spread over repeats."""
+    keys = (("registered", "Registered images"), ("points3D", "3D points"), ("observations", "Tie points"),
+            ("track_length", "Mean track length"), ("reprojection_error", "Reprojection error (px)"))
+    fig, axes = plt.subplots(1, len(keys), figsize=(3.1 * len(keys), 3.2))
+    names = [v["name"] for v in variants]
+    colours = [KIND_COLOURS.get(v["kind"], "#888") for v in variants]
+    for ax, (k, label) in zip(axes, keys):
+        vals = [_num(v.get(k)) for v in variants]
+        err = [_num(v.get("spread", {}).get(k)) for v in variants]
+        ax.bar(range(len(vals)), vals, yerr=err if any(err) else None, color=colours, capsize=3)
+        ax.set_title(label, fontsize=10)
+        ax.set_xticks(range(len(vals)))
+        ax.set_xticklabels(names, rotation=60, ha="right", fontsize=8)
+        ax.tick_params(axis="y", labelsize=8)
+    fig.tight_layout()
+    return _png(fig)
+
+
+def histograms(original: np.ndarray, enhanced: np.ndarray) -> bytes:
+    """256-bin luminance histograms before and after."""
+    fig, ax = plt.subplots(figsize=(4.2, 2.4))
+    for g, label, c in ((original, "before", "#6b7280"), (enhanced, "after", "#2563eb")):
+        h = np.bincount(g.ravel(), minlength=256)
+        ax.fill_between(np.arange(256), h, step="mid", alpha=0.45, color=c, label=label)
+    ax.set_xlim(0, 255)
+    ax.set_yticks([])
+    ax.set_xlabel("grey level (Y)", fontsize=8)
+    ax.tick_params(labelsize=8)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return _png(fig)
+
+
+def cloud_views(xyz: np.ndarray, rgb: np.ndarray, centres: np.ndarray, title: str, max_points: int = 30000) -> bytes:
+    """A top view and a side view of a sparse cloud, points in their colours
+    and camera centres in red.  The axes are the model's principal axes."""
+    fig, axes = plt.subplots(1, 2, figsize=(8.4, 3.6))
+    if len(xyz) == 0:
+        for ax in axes:
+            ax.text(0.5, 0.5, "no model", ha="center", va="center")
+            ax.set_axis_off()
+        return _png(fig)
+    # robust extent: drop the farthest 1 % of points from the median
+    med = np.median(xyz, 0)
+    d = np.linalg.norm(xyz - med, axis=1)
+    keep = d <= np.quantile(d, 0.99)
+    xyz, rgb = xyz[keep], rgb[keep]
+    if len(xyz) > max_points:
+        idx = np.random.default_rng(0).choice(len(xyz), max_points, replace=False)
+        xyz, rgb = xyz[idx], rgb[idx]
+    centre = xyz.mean(0)
+    # principal axes: the smallest variance is "up" for a survey block
+    _, _, vt = np.linalg.svd(np.vstack([xyz, centres]) - centre, full_matrices=False)
+    if len(centres) and ((centres - centre) @ vt[2]).mean() < 0:
+        vt[2] = -vt[2]  # cameras above the ground in the side view
+    vt[1] = np.cross(vt[2], vt[0])  # a right-handed frame, so the top view is not mirrored
+    p = (xyz - centre) @ vt.T
+    c = (centres - centre) @ vt.T if len(centres) else np.zeros((0, 3))
+    for ax, (i, j), label in ((axes[0], (0, 1), "top view"), (axes[1], (0, 2), "side view")):
+        ax.scatter(p[:, i], p[:, j], s=1.5, c=rgb / 255.0, linewidths=0)
+        if len(c):
+            ax.scatter(c[:, i], c[:, j], s=10, c="#dc2626", marker="^", linewidths=0, label="cameras")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(f"{title}: {label}", fontsize=9)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.set_facecolor("#f3f4f6")
+    fig.tight_layout()
+    return _png(fig)
