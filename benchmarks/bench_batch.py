@@ -25,7 +25,7 @@ SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "copr" / "ima
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--images", type=int, default=12)
+    ap.add_argument("--images", type=int, default=41)
     ap.add_argument("--method", default="proposed")
     args = ap.parse_args()
     files = sorted(SHARED.glob("*.jpg"))[: args.images]

@@ -386,6 +386,27 @@ def run_batch(src: str | Path, dst: str | Path, pipeline: str, quality: int = 95
     return summary
 
 
+def _worker_context():
+    """A fork server that has imported Tiepoint (workers start warm and
+    share no OpenCV or Numba threads with the parent); spawn where the
+    platform has no fork server."""
+    import multiprocessing
+
+    try:
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(["tiepoint.batch", "tiepoint.methods", "tiepoint.kernels", "cv2"])
+        return ctx
+    except ValueError:
+        return multiprocessing.get_context("spawn")
+
+
+def _warm_worker() -> None:
+    """Compile (or load from the cache) the kernels before the first file."""
+    from .methods import enhance
+
+    enhance(np.zeros((8, 8, 3), np.uint8), "proposed")
+
+
 def _progress(n: int, progress: bool | None, log):
     if progress is None:
         progress = hasattr(log, "isatty") and log.isatty()
@@ -424,10 +445,9 @@ def _execute(tasks: list[Task], pipeline: str, quality: int, max_pixels: int, jo
         for t in tasks:
             yield process_file(t, pipeline, quality, max_pixels)
         return
-    import multiprocessing
-
     summary.executor = f"{jobs} processes"
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=_worker_context(),
+                             initializer=_warm_worker) as pool:
         futures = [pool.submit(process_file, t, pipeline, quality, max_pixels) for t in tasks]
         for fut in as_completed(futures):
             yield fut.result()

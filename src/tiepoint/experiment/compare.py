@@ -19,6 +19,7 @@ similarity alignment.  With ``repeats`` > 1 the mapping runs with seeds
 
 from __future__ import annotations
 
+import json
 import math
 import multiprocessing
 import os
@@ -137,8 +138,7 @@ class Experiment:
     # ------------------------------------------------------------- stages
 
     def _enhance(self, v: Variant, spec: VariantSpec) -> tuple[Path, float]:
-        """Enhanced images into the variant's folder (metadata kept), with the
-        image quality metrics of each original/enhanced pair."""
+        """Enhanced images into the variant's folder, metadata kept."""
         key = fingerprint(["enhance", __version__, spec.pipeline, self.opts.jpeg_quality, _listing(self.images)])
         if v.done("enhance", key) and v.images.is_dir():
             return v.images, 0.0
@@ -146,29 +146,29 @@ class Experiment:
         if v.images.exists():
             shutil.rmtree(v.images)
         pipeline = resolve(spec.pipeline)
-        quality = {}
         for n in self.names:
             try:
                 src = read_image(self.images / n)
-                out = run(src.pixels, pipeline)
-                write_like(v.images / n, src, out, self.opts.jpeg_quality)
+                write_like(v.images / n, src, run(src.pixels, pipeline), self.opts.jpeg_quality)
             except (ImageError, ValueError, OSError) as e:
                 raise ExperimentError(f"{spec.name}: cannot enhance {self.images / n}: {e}") from None
-            quality[n] = metrics(src.pixels, out)
         dt = time.perf_counter() - t
-        v.record("enhance", key, seconds=dt, pipeline=spec.pipeline, quality=quality)
+        v.record("enhance", key, seconds=dt, pipeline=spec.pipeline)
         return v.images, dt
 
-    def _quality_alone(self, v: Variant, image_dir: Path, names: list[str]) -> dict[str, Any]:
-        key = fingerprint(["quality", __version__, _listing(image_dir)])
+    def _quality(self, v: Variant, image_dir: Path, names: list[str], against: Path | None) -> dict[str, Any]:
+        """Image quality metrics of each image as written (``against`` the
+        originals for an enhanced variant), recorded as a stage."""
+        key = fingerprint(["quality", __version__, _listing(image_dir), str(against)])
         rec = v.done("quality", key)
         if rec is None:
             q = {}
             for n in names:
                 try:
-                    q[n] = metrics(read_image(image_dir / n).pixels)
+                    img = read_image(image_dir / n).pixels
+                    q[n] = metrics(read_image(against / n).pixels, img) if against else metrics(img)
                 except (ImageError, ValueError, OSError) as e:
-                    raise ExperimentError(f"{v.name}: cannot read {image_dir / n}: {e}") from None
+                    raise ExperimentError(f"{v.name}: cannot measure {image_dir / n}: {e}") from None
             rec = v.record("quality", key, quality=q)
         return rec["quality"]
 
@@ -212,12 +212,9 @@ class Experiment:
             seconds["match"] = dt
             self.log(f"  {spec.name}: {matcher} matching in {dt:.1f} s")
         feats = R.feature_stats(v.database)
-        if spec.kind == "enhanced":
-            quality = v.stages()["enhance"]["quality"]
-        elif spec.kind in ("original", "reference"):
-            quality = self._quality_alone(v, image_dir, names)
-        else:
-            quality = {}
+        quality = {}
+        if spec.kind in ("enhanced", "original", "reference"):
+            quality = self._quality(v, image_dir, names, self.images if spec.kind == "enhanced" else None)
         repeats = []
         for i in range(self.opts.repeats):
             seed = sd["seed"] + i
@@ -308,6 +305,13 @@ class Experiment:
                        "overhead_fraction": own / busy if busy else 0.0,
                        "other_fraction": max(own - enhance, 0.0) / busy if busy else 0.0},
         }
+        if colmap == 0.0:  # nothing was reconstructed this time: keep the timing of the run that did it
+            try:
+                before = json.loads(self.ws.results.read_text())["timing"]
+                if before.get("colmap_seconds", 0) > 0:
+                    doc["timing"] = {**before, "resumed": True, "resume_seconds": total}
+            except (OSError, ValueError, KeyError):
+                pass
         write_json(self.ws.results, doc)
         write_atomic(self.ws.tables, tables_markdown(doc).encode())
         return doc
