@@ -82,7 +82,7 @@ def test_methods_json(capsys):
     assert {"he", "clahe", "amce", "proposed"} <= {m["name"] for m in reg}
 
 
-@pytest.mark.parametrize("cmd", ["enhance", "frames", "metrics", "degrade", "methods", "compare", "report", "demo"])
+@pytest.mark.parametrize("cmd", ["enhance", "frames", "metrics", "degrade", "methods", "compare", "georeference", "report", "demo"])
 def test_help_has_examples(cmd, capsys):
     with pytest.raises(SystemExit) as e:
         main([cmd, "--help"])

@@ -55,3 +55,16 @@ def test_pose_errors_measure_a_known_rotation_error():
     e = pose_errors(_model(centres, bad), _model(centres, rots))
     assert e["rotation_max_deg"] == pytest.approx(2.0, abs=0.4)
     assert e["rotation_median_deg"] < 0.5
+
+
+def test_zlib_survives_pycolmap(tmp_path):
+    """Regression: with pycolmap 4.2.1 imported before zlib, compressing
+    (np.savez_compressed, gzip) aborted the process."""
+    import subprocess
+    import sys
+
+    code = ("import tiepoint.sfm.reconstruct, zlib, io, numpy as np; b = io.BytesIO(); "
+            "np.savez_compressed(b, a=np.arange(10000.0)); c = zlib.compressobj(); "
+            "print(len(c.compress(b'y' * 100000) + c.flush()))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-500:]

@@ -47,6 +47,11 @@ EXAMPLES = {
   tiepoint compare frames/ ws-tunnel --methods clahe --camera-model SIMPLE_RADIAL_FISHEYE --matcher sequential
   tiepoint compare copr/images ws-copr --methods proposed --max-image-size 1600 --threshold 0.002 --repeats 3
   tiepoint compare dark/ ws --pipeline mine="sigmoid, clahe clip=3, bilateral on=luma"
+  tiepoint compare copr/images ws-copr --methods proposed --gcp copr/gcp_list.txt --check-auto corners
+""",
+    "georeference": """examples:
+  tiepoint georeference ws/variants/original/sparse/0/0 gcp_list.txt --images photos/ --out geo/
+  tiepoint georeference model/ gcp_list.txt --check gcp02,gcp07 --json
 """,
     "report": """examples:
   tiepoint report ws-sofa            # writes ws-sofa/report.html
@@ -312,7 +317,10 @@ def _experiment_options(args: argparse.Namespace):
             raise SystemExit(f"tiepoint: --pipeline expects NAME=PIPELINE, got {item!r}")
         pipelines[name.strip()] = text.strip()
     methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else []
+    check = [c.strip() for c in args.check.split(",") if c.strip()] if args.check else None
     return ExperimentOptions(methods=methods, pipelines=pipelines, thresholds=thresholds,
+                             gcp=Path(args.gcp) if args.gcp else None, check=check,
+                             check_auto=args.check_auto or "corners", geo_max_error=args.geo_max_error,
                              reference_images=Path(args.reference_images) if args.reference_images else None,
                              reference_model=Path(args.reference_model) if args.reference_model else None,
                              repeats=args.repeats, colours=args.colours, jpeg_quality=args.quality,
@@ -342,6 +350,59 @@ def _add_sfm_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--seed", type=int, default=0, help="random seed of every COLMAP stage (default %(default)s)")
     g.add_argument("--quality", type=int, default=95, help="JPEG quality of enhanced images (default %(default)s)")
     g.add_argument("--verbose", action="store_true", help="show COLMAP's own log")
+
+
+def _add_geo_options(p: argparse.ArgumentParser, required: bool = False) -> None:
+    g = p.add_argument_group("ground control (OpenDroneMap gcp_list.txt)")
+    if not required:
+        g.add_argument("--gcp", metavar="GCP_LIST", help="georeference every variant and measure check points")
+    ck = g.add_mutually_exclusive_group()
+    ck.add_argument("--check", metavar="NAME,NAME", help="these targets are check points; the rest control")
+    ck.add_argument("--check-auto", choices=("corners", "spread"),
+                    help="half the targets as check points: at the block's corners (default, as the first "
+                         "paper) or spread evenly")
+    g.add_argument("--geo-max-error", type=float, help="robust fit threshold in the file's units "
+                   "(default 2 %% of the control points' spread)")
+
+
+def cmd_georeference(args: argparse.Namespace) -> int:
+    import pycolmap
+
+    from .geo.gcp import GcpError, parse_gcp, split_targets
+    from .geo.georeference import GeoError, georeference, transformed
+    from .geo.raster import dsm_and_ortho
+    from .sfm.workspace import write_json
+
+    try:
+        gcp = parse_gcp(args.gcp_list)
+        check = [c.strip() for c in args.check.split(",") if c.strip()] if args.check else None
+        control, checks = split_targets(gcp.targets, check, args.check_auto or "corners", args.seed)
+        rec = pycolmap.Reconstruction(args.model)
+        acc = georeference(rec, gcp, control, checks, max_error=args.geo_max_error, seed=args.seed)
+    except (GcpError, GeoError, ValueError) as e:
+        print(f"tiepoint: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    geo = transformed(rec, acc["transform"])
+    (out / "model").mkdir(parents=True, exist_ok=True)
+    geo.write(out / "model")
+    if args.images:
+        acc.update(dsm_and_ortho(geo, Path(args.images), out, gcp.crs_wkt))
+    write_json(out / "accuracy.json", acc)
+    if args.json:
+        print((out / "accuracy.json").read_text())
+    else:
+        print(f"control: {', '.join(control)}; check: {', '.join(checks) or 'none'}")
+        for c in acc["check"]:
+            print(f"  {c['name']}: E_XY {c['e_xy']:.3f}  E_Z {c['e_z']:.3f}")
+        print(f"check RMSE XY {acc['rmse_xy']:.3f}  Z {acc['rmse_z']:.3f}; control residual RMSE XY "
+              f"{acc['control_rmse_xy']:.3f}  Z {acc['control_rmse_z']:.3f}")
+        for u in acc["untriangulated"]:
+            print(f"  not triangulated: {u['name']}: {u['reason']}")
+        if acc.get("note"):
+            print(f"note: {acc['note']}")
+        print(f"written: {out}")
+    return 0
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
@@ -385,7 +446,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"Rendering a synthetic survey of {cols * rows} images into {root / 'survey'} ...", file=sys.stderr)
     survey = make_survey(root / "survey", spec)
     opts = ExperimentOptions(methods=["clahe", "proposed"], reference_images=survey.bright,
-                             reference_model=survey.truth, jobs=args.jobs, sfm=SfmOptions(seed=args.seed))
+                             reference_model=survey.truth, gcp=survey.root / "gcp_list.txt", jobs=args.jobs,
+                             sfm=SfmOptions(seed=args.seed))
     Experiment(survey.dark, root / "experiment", opts).run(command=" ".join(["tiepoint"] + sys.argv[1:]))
     from .report.html import build_report
 
@@ -493,9 +555,24 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--repeats", type=int, default=1, help="mapping runs per variant with seeds seed..seed+N-1")
     c.add_argument("--colours", choices=("original", "enhanced"), default="original",
                    help="point colours of enhanced variants (default: from the original images)")
+    _add_geo_options(c)
     c.add_argument("--no-report", action="store_true", help="skip report.html")
     _add_sfm_options(c)
     c.set_defaults(func=cmd_compare)
+
+    gr = sub.add_parser("georeference", help="georeference one COLMAP model with control points, measure check points",
+                        epilog=EXAMPLES["georeference"], formatter_class=fmt,
+                        description="Triangulate the targets of an OpenDroneMap gcp_list.txt in MODEL, fit a "
+                        "similarity on the control points (robust, at least 3), and report check point errors; "
+                        "with --images also a DSM and an orthophoto (GeoTIFF).")
+    gr.add_argument("model", help="a COLMAP model folder (cameras, images, points3D)")
+    gr.add_argument("gcp_list")
+    gr.add_argument("--images", help="the original images, for the orthophoto's colours (and the DSM)")
+    gr.add_argument("--out", default="georeferenced", help="output folder (default %(default)s)")
+    gr.add_argument("--seed", type=int, default=0)
+    gr.add_argument("--json", action="store_true")
+    _add_geo_options(gr, required=True)
+    gr.set_defaults(func=cmd_georeference)
 
     rp = sub.add_parser("report", help="write report.html for an experiment workspace", epilog=EXAMPLES["report"],
                         formatter_class=fmt, description="One self-contained HTML page (figures embedded, "

@@ -63,11 +63,17 @@ class ExperimentOptions:
     colours: str = "original"
     jpeg_quality: int = 95
     jobs: int = 0  # variants reconstructed at once, each in its own process (0: one per core)
+    gcp: Path | None = None  # OpenDroneMap gcp_list.txt: georeference every variant, measure check points
+    check: list[str] | None = None  # explicit check point names
+    check_auto: str = "corners"  # or "spread"
+    geo_max_error: float | None = None  # robust fit threshold in the file's units
     sfm: R.SfmOptions = field(default_factory=R.SfmOptions)
 
     def __post_init__(self) -> None:
         if self.repeats < 1:
             raise ValueError("repeats must be at least 1")
+        if self.check_auto not in ("corners", "spread"):
+            raise ValueError("check_auto must be 'corners' or 'spread'")
         if self.colours not in ("original", "enhanced"):
             raise ValueError("colours must be 'original' or 'enhanced'")
         for m in self.methods:
@@ -128,6 +134,16 @@ class Experiment:
         self.names = [str(p.relative_to(self.images)) for p in list_images(self.images)]
         if len(self.names) < 2:
             raise ExperimentError(f"{self.images}: needs at least two images, found {len(self.names)}")
+        self.gcp = None
+        self.split: tuple[list[str], list[str]] = ([], [])
+        if opts.gcp:
+            from ..geo.gcp import parse_gcp, split_targets
+
+            self.gcp = parse_gcp(opts.gcp)
+            try:
+                self.split = split_targets(self.gcp.targets, opts.check, opts.check_auto, opts.sfm.seed)
+            except ValueError as e:
+                raise ExperimentError(str(e)) from None
         self.reference = None
         if opts.reference_model:
             try:
@@ -171,6 +187,40 @@ class Experiment:
                     raise ExperimentError(f"{v.name}: cannot measure {image_dir / n}: {e}") from None
             rec = v.record("quality", key, quality=q)
         return rec["quality"]
+
+    def _georeference(self, v: Variant, models: list, map_key: str, seed: int, spec: VariantSpec,
+                      products: bool) -> dict[str, Any]:
+        """Accuracy on the check points for the largest model; with
+        ``products``, the georeferenced model, DSM and orthophoto too."""
+        from ..geo.georeference import GeoError, georeference, transformed
+        from ..geo.raster import dsm_and_ortho
+
+        key = fingerprint(["geo", map_key, Path(self.opts.gcp).read_bytes().hex(), self.split,
+                           self.opts.geo_max_error, products])
+        rec = v.done(f"geo-{seed}", key)
+        if rec is not None:
+            return rec["accuracy"]
+        if not models:
+            acc: dict[str, Any] = {"error": "no model to georeference"}
+        else:
+            try:
+                acc = georeference(models[0], self.gcp, *self.split, max_error=self.opts.geo_max_error, seed=seed)
+            except GeoError as e:
+                acc = {"error": str(e)}
+            if products and "error" not in acc:
+                geo = transformed(models[0], acc["transform"])
+                out = v.root / "geo"
+                (out / "model").mkdir(parents=True, exist_ok=True)
+                geo.write(out / "model")
+                colours = spec.source if spec.kind == "reference" else self.images
+                try:
+                    acc.update(dsm_and_ortho(geo, colours, out, self.gcp.crs_wkt))
+                except (ValueError, OSError) as e:
+                    acc["raster_error"] = str(e)
+                self.log(f"  {spec.name}: check points RMSE XY {acc['rmse_xy']:.3f}, Z {acc['rmse_z']:.3f}; "
+                         f"DSM {acc.get('dsm_resolution_cm', float('nan')):.1f} cm/px")
+        v.record(f"geo-{seed}", key, accuracy=acc)
+        return acc
 
     def _sfm(self, spec: VariantSpec) -> R.SfmOptions:
         d = self.opts.sfm.todict()
@@ -243,6 +293,9 @@ class Experiment:
             stats["map_seconds"] = done.get("seconds", 0.0)
             if self.reference is not None and models:
                 stats["pose"] = R.pose_errors(models[0], self.reference)
+            if self.gcp is not None:
+                stats["accuracy"] = self._georeference(v, models, map_key, seed, spec,
+                                                       products=(i == 0))
             repeats.append(stats)
         stage = v.stages()
         colmap_s = stage["extract"]["seconds"] + stage["match"]["seconds"] + sum(r["map_seconds"] for r in repeats)
@@ -299,6 +352,11 @@ class Experiment:
         doc = {
             "tiepoint": __version__, "versions": versions(), "images": str(self.images), "command": command,
             "options": self.opts.todict(), "control": control, "variants": results,
+            "gcp": None if self.gcp is None else {
+                "file": str(self.opts.gcp), "projection": self.gcp.projection, "targets": len(self.gcp.targets),
+                "control": self.split[0], "check": self.split[1],
+                "split": "explicit" if self.opts.check is not None else self.opts.check_auto,
+                "z_meaningful": not self.gcp.flat_z},
             "summary": summarise(results, control),
             "timing": {"wall_seconds": total, "jobs": jobs, "busy_seconds": busy, "colmap_seconds": colmap,
                        "enhance_seconds": enhance, "other_seconds": max(own - enhance, 0.0),
@@ -364,6 +422,15 @@ def _aggregate(repeats: list[dict[str, Any]]) -> dict[str, Any]:
         spread[k] = float(finite.std()) if finite.size else math.nan
         if k in ("models", "registered", "points3D", "observations") and len(repeats) == 1:
             out[k] = int(vals[0])
+    accs = [r["accuracy"] for r in repeats if r.get("accuracy") and "error" not in r["accuracy"]]
+    if accs:
+        out["accuracy"] = dict(repeats[0]["accuracy"])
+        for k in ("rmse_xy", "rmse_z", "control_rmse_xy", "control_rmse_z"):
+            vals = [a[k] for a in accs if isinstance(a[k], float) and math.isfinite(a[k])]
+            out["accuracy"][k] = float(np.mean(vals)) if vals else math.nan
+            spread[k] = float(np.std(vals)) if vals else math.nan
+    elif repeats and repeats[0].get("accuracy"):
+        out["accuracy"] = repeats[0]["accuracy"]
     poses = [r.get("pose") for r in repeats if r.get("pose")]
     if poses:
         out["pose"] = {k: float(np.mean([p[k] for p in poses])) for k in poses[0]}
@@ -414,6 +481,11 @@ def summarise(results: list[dict[str, Any]], control: str | None) -> dict[str, A
         if vals:
             top = better(r[k] for r in vals)
             wins[k] = [r["name"] for r in vals if r[k] == top]
+    geo = [r for r in cands if (r.get("accuracy") or {}).get("rmse_xy") is not None
+           and math.isfinite(r["accuracy"]["rmse_xy"])]
+    if geo:
+        top = min(r["accuracy"]["rmse_xy"] for r in geo)
+        wins["check_rmse_xy"] = [r["name"] for r in geo if r["accuracy"]["rmse_xy"] == top]
     posed = [r for r in cands if r.get("pose")]
     if posed:
         top = min(r["pose"]["position_median"] for r in posed)

@@ -56,6 +56,14 @@ def tables_markdown(doc: dict[str, Any]) -> str:
         lines.append("| Camera rotation error, median (deg) | "
                      + " | ".join(_fmt(r["pose"]["rotation_median_deg"], "{:.3f}") if r.get("pose") else "n/a"
                                   for r in vs) + " |")
+    if any(r.get("accuracy") for r in vs):
+        def acc(r, k, fmt):
+            a = r.get("accuracy") or {}
+            return _fmt(a.get(k), fmt) if "error" not in a else "failed"
+        for k, label in (("rmse_xy", "Check point RMSE XY"), ("rmse_z", "Check point RMSE Z"),
+                         ("control_rmse_xy", "Control residual RMSE XY"), ("control_rmse_z", "Control residual RMSE Z")):
+            lines.append(f"| {label} | " + " | ".join(acc(r, k, "{:.3f}") for r in vs) + " |")
+        lines.append("| DEM resolution (cm/px) | " + " | ".join(acc(r, "dsm_resolution_cm", "{:.1f}") for r in vs) + " |")
     lines.append("| SIFT peak threshold | " + " | ".join(f"{r['peak_threshold']:.5g}" for r in vs) + " |")
     lines.append("| COLMAP time (s) | " + " | ".join(f"{r['colmap_seconds']:.1f}" for r in vs) + " |")
     lines += ["", "## Models (second paper, Tables 2 and 3)", "",
@@ -70,6 +78,23 @@ def tables_markdown(doc: dict[str, Any]) -> str:
     lines += ["", "## Summary", "", doc["summary"]["text"] or "No enhancement was run.", ""]
     for k, names in doc["summary"]["winners"].items():
         lines.append(f"- best {k.replace('_', ' ')}: {', '.join(names)}")
+    g = doc.get("gcp")
+    if g:
+        lines += ["", "## Check points", "",
+                  f"Ground control `{g['file']}` ({g['targets']} targets): control {', '.join(g['control'])}; "
+                  f"check {', '.join(g['check']) or 'none'} ({g['split']})."
+                  + ("" if g["z_meaningful"] else " Every target Z in the file is the same, so only XY accuracy "
+                     "means anything here."), ""]
+        for r in vs:
+            a = r.get("accuracy") or {}
+            if "error" in a:
+                lines.append(f"- {r['name']}: georeferencing failed: {a['error']}")
+                continue
+            pts = ", ".join(f"{c['name']} E_XY {c['e_xy']:.3f} E_Z {c['e_z']:.3f}" for c in a.get("check", []))
+            bad = "; ".join(f"{u['name']}: {u['reason']}" for u in a.get("untriangulated", []))
+            rej = ", ".join(a.get("rejected_control", []))
+            lines.append(f"- {r['name']}: {pts or 'no check point triangulated'}"
+                         + (f"; rejected control: {rej}" if rej else "") + (f"; not triangulated: {bad}" if bad else ""))
     unreg = [(r["name"], r["unregistered"]) for r in vs if r["unregistered"]]
     if unreg:
         lines += ["", "## Images the largest model did not register", ""]

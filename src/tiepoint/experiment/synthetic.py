@@ -12,7 +12,8 @@ then area-averaged).
 
 Written out: ``bright/`` (the clean renders), ``dark/`` (darkened, vignetted
 and noisy like a dusk flight or a lamp-lit tunnel), ``truth/`` (a COLMAP
-model with the true cameras), ``targets.csv`` and an OpenDroneMap
+model with the true cameras), ``terrain.npz`` (the true height grid),
+``targets.csv`` and an OpenDroneMap
 ``gcp_list.txt`` with the targets' true pixel positions, and
 ``survey.json`` with every setting.  Images are JPEGs with EXIF focal length
 (35 mm equivalent), as a camera writes them.
@@ -260,6 +261,13 @@ def make_survey(root: str | Path, spec: SurveySpec | None = None) -> Survey:
                     gcp_rows.append((t, px, py, name, tname))
     (root / "truth").mkdir(parents=True, exist_ok=True)
     truth.write(root / "truth")
+    # the true heights on a 5x coarser grid (cell centres), for checking DSMs
+    k = 5
+    h, w = terrain.shape
+    coarse = cv2.resize(terrain.height, (w // k, h // k), interpolation=cv2.INTER_AREA)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, height=coarse, x0=terrain.x0, y_top=terrain.y1, res=terrain.res * w / (w // k))
+    write_atomic(root / "terrain.npz", buf.getvalue())
     lines = ["+proj=tmerc +lat_0=0 +lon_0=0 +k=1 +x_0=0 +y_0=0 +ellps=WGS84 +units=m +no_defs"]
     lines += [f"{t[0]:.4f}\t{t[1]:.4f}\t{t[2]:.4f}\t{px:.3f}\t{py:.3f}\t{n}\t{tn}" for t, px, py, n, tn in gcp_rows]
     write_atomic(root / "gcp_list.txt", ("\n".join(lines) + "\n").encode())

@@ -1,0 +1,1 @@
+"""Ground control, georeferencing with check points, DSM and orthophoto."""

@@ -1,0 +1,170 @@
+"""OpenDroneMap ``gcp_list.txt``: reading, and the control/check split.
+
+The first line is the projection: a PROJ string (``+proj=utm +zone=11
+...``), ``EPSG:NNNN``, or OpenDroneMap's ``WGS84 UTM 11N``.  Each further
+line is ``geo_x geo_y geo_z pixel_x pixel_y image [name]``, tab or space
+separated (with tabs, image names may hold spaces); ``#`` starts a comment.
+Targets without a name are grouped by their coordinates.  Coordinates stay
+in the file's projection.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+
+class GcpError(ValueError):
+    """A bad ground control file; the message names the file and line."""
+
+
+@dataclass
+class Observation:
+    image: str
+    x: float
+    y: float
+    line: int
+
+
+@dataclass
+class Target:
+    name: str
+    xyz: np.ndarray
+    observations: list[Observation] = field(default_factory=list)
+
+
+@dataclass
+class GcpFile:
+    path: Path
+    projection: str
+    crs_wkt: str | None
+    targets: dict[str, Target]
+
+    @property
+    def flat_z(self) -> bool:
+        """True where every target has the same Z (copr: all 0), so only XY
+        accuracy means anything."""
+        zs = {float(t.xyz[2]) for t in self.targets.values()}
+        return len(zs) <= 1
+
+
+_UTM = re.compile(r"^\s*WGS\s*-?84\s+UTM\s+(\d{1,2})\s*([NS])\s*$", re.I)
+
+
+def parse_projection(text: str) -> str | None:
+    """The CRS of a header line as WKT (via pyproj), or None for a local
+    frame the file does not name."""
+    import pyproj
+
+    t = text.strip()
+    m = _UTM.match(t)
+    if m:
+        zone, hemi = int(m.group(1)), m.group(2).upper()
+        if not 1 <= zone <= 60:
+            raise ValueError(f"UTM zone {zone} is not in 1-60")
+        return pyproj.CRS.from_epsg((32600 if hemi == "N" else 32700) + zone).to_wkt()
+    if t.upper().startswith("EPSG:") or t.startswith("+proj") or t.startswith("+init"):
+        return pyproj.CRS.from_user_input(t).to_wkt()
+    raise ValueError(f"not a projection: {t!r} (expected a PROJ string, EPSG:NNNN or 'WGS84 UTM 11N')")
+
+
+def parse_gcp(path: str | Path) -> GcpFile:
+    path = Path(path)
+    try:
+        lines = path.read_text(encoding="utf-8-sig").splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise GcpError(f"{path}: cannot be read ({e})") from None
+    body = [(i + 1, ln.split("#", 1)[0].rstrip("\r\n")) for i, ln in enumerate(lines)]
+    body = [(n, ln) for n, ln in body if ln.strip()]
+    if not body:
+        raise GcpError(f"{path}: empty (expected a projection line and observations)")
+    n0, head = body[0]
+    try:
+        crs = parse_projection(head)
+    except Exception as e:
+        raise GcpError(f"{path}:{n0}: {e}") from None
+    targets: dict[str, Target] = {}
+    unnamed: dict[tuple[float, float, float], str] = {}
+    for n, ln in body[1:]:
+        fields = [f.strip() for f in ln.split("\t")] if "\t" in ln else ln.split()
+        fields = [f for f in fields if f != ""]
+        if len(fields) not in (6, 7):
+            raise GcpError(f"{path}:{n}: expected 6 or 7 fields (geo_x geo_y geo_z pixel_x pixel_y image [name]), "
+                           f"got {len(fields)}")
+        try:
+            gx, gy, gz, px, py = (float(f) for f in fields[:5])
+        except ValueError:
+            raise GcpError(f"{path}:{n}: the first five fields must be numbers, got {' '.join(fields[:5])!r}") from None
+        if not all(math.isfinite(v) for v in (gx, gy, gz, px, py)):
+            raise GcpError(f"{path}:{n}: coordinates must be finite")
+        if px < 0 or py < 0:
+            raise GcpError(f"{path}:{n}: pixel coordinates must not be negative ({px}, {py})")
+        image = fields[5]
+        key = (gx, gy, gz)
+        if len(fields) == 7:
+            name = fields[6]
+        else:
+            name = unnamed.setdefault(key, f"target{len(unnamed) + 1:02d}")
+        t = targets.get(name)
+        if t is None:
+            t = targets[name] = Target(name, np.array(key, float))
+        elif not np.allclose(t.xyz, key, atol=1e-6):
+            raise GcpError(f"{path}:{n}: target {name} has other coordinates on an earlier line")
+        t.observations.append(Observation(image, px, py, n))
+    if not targets:
+        raise GcpError(f"{path}: no observations after the projection line")
+    return GcpFile(path, head.strip(), crs, targets)
+
+
+def split_targets(targets: dict[str, Target], check: list[str] | None = None, auto: str = "corners",
+                  seed: int = 0) -> tuple[list[str], list[str]]:
+    """``(control, check)`` names.  Explicit check names, or automatic: half
+    of the targets (rounded down, leaving at least three for control) as
+    check points, at the ``corners`` of the block (the farthest target in
+    each quadrant around the centroid first, then the next farthest, as the
+    first paper chose them) or ``spread`` evenly (control and check points
+    alternate along a farthest-point order).
+    Ties are broken by a seeded shuffle, so the split is reproducible."""
+    names = sorted(targets)
+    if check is not None:
+        unknown = [c for c in check if c not in targets]
+        if unknown:
+            raise ValueError(f"unknown check point(s): {', '.join(unknown)} (targets: {', '.join(names)})")
+        return [n for n in names if n not in check], sorted(check)
+    n_check = min(len(names) // 2, max(len(names) - 3, 0))
+    if n_check == 0:
+        return names, []
+    rng = np.random.default_rng(seed)
+    order = list(rng.permutation(names))
+    xy = {n: targets[n].xyz[:2] for n in names}
+    c = np.mean([xy[n] for n in names], axis=0)
+    if auto == "corners":
+        dist = {n: float(np.linalg.norm(xy[n] - c)) for n in names}
+        picked: list[str] = []
+        quads: dict[tuple[bool, bool], list[str]] = {}
+        for n in order:
+            quads.setdefault((bool(xy[n][0] >= c[0]), bool(xy[n][1] >= c[1])), []).append(n)
+        for q in sorted(quads):
+            best = max(quads[q], key=lambda n: dist[n])
+            if len(picked) < n_check:
+                picked.append(best)
+        for n in sorted(order, key=lambda n: -dist[n]):
+            if len(picked) >= n_check:
+                break
+            if n not in picked:
+                picked.append(n)
+    elif auto == "spread":
+        # farthest-point order over all targets, then control and check alternate along it,
+        # so that both sets cover the block evenly
+        fps = [max(order, key=lambda n: float(np.linalg.norm(xy[n] - c)))]
+        while len(fps) < len(names):
+            rest = [n for n in order if n not in fps]
+            fps.append(max(rest, key=lambda n: min(float(np.linalg.norm(xy[n] - xy[m])) for m in fps)))
+        picked = fps[1::2][:n_check]
+    else:
+        raise ValueError(f"check-auto must be 'corners' or 'spread', not {auto!r}")
+    return [n for n in names if n not in picked], sorted(picked)

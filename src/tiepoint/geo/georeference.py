@@ -1,0 +1,207 @@
+"""Georeferencing a model with control points and measuring real accuracy on
+withheld check points (first paper, Table 4; OpenDroneMap issue 1302).
+
+Each target is triangulated from its image observations in the registered
+images (linear triangulation on undistorted rays, then Gauss-Newton on the
+reprojection error); a similarity transform is fitted on the control points
+(robust, at least three) and applied; the check points give
+``E_XY = sqrt((x_m - x_c)^2 + (y_m - y_c)^2)`` and ``E_Z = |z_m - z_c|``
+and their RMSE (algorithms.md, section 7).  Control residuals are reported
+apart: they are fit residuals, not accuracy.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pycolmap
+
+from .gcp import GcpFile, Target
+
+
+class GeoError(ValueError):
+    pass
+
+
+@dataclass
+class Triangulated:
+    name: str
+    xyz: np.ndarray | None
+    views: int
+    reprojection_error: float
+    reason: str = ""
+
+
+def _views(rec: pycolmap.Reconstruction, target: Target):
+    out, missing = [], []
+    for o in target.observations:
+        im = rec.find_image_with_name(o.image)
+        if im is None or not im.has_pose:
+            missing.append(o.image)
+            continue
+        cam = rec.camera(im.camera_id)
+        if not (0 <= o.x <= cam.width and 0 <= o.y <= cam.height):
+            missing.append(f"{o.image} (pixel outside the image)")
+            continue
+        out.append((np.asarray(im.cam_from_world().matrix(), float), cam, np.array([o.x, o.y], float), o.image))
+    return out, missing
+
+
+def triangulate(rec: pycolmap.Reconstruction, target: Target, max_reprojection: float = 8.0) -> Triangulated:
+    """The target from all its registered views; where that fails or leaves
+    a reprojection error over ``max_reprojection`` pixels and three or more
+    views exist, the best leave-one-out solution (the dropped image is
+    named in ``reason``)."""
+    views, missing = _views(rec, target)
+    best = _triangulate_views(target.name, views, missing)
+    if len(views) >= 3 and (best.xyz is None or best.reprojection_error > max_reprojection):
+        tries = []
+        for k in range(len(views)):
+            t = _triangulate_views(target.name, views[:k] + views[k + 1:], missing)
+            if t.xyz is not None:
+                tries.append((t.reprojection_error, k, t))
+        if tries:
+            err, k, t = min(tries, key=lambda x: x[0])
+            if err <= max_reprojection:
+                t.reason = f"observation in {views[k][3]} left out (inconsistent with the others)"
+                return t
+    if best.xyz is not None and best.reprojection_error > max_reprojection:
+        return Triangulated(target.name, None, best.views, best.reprojection_error,
+                            f"observations disagree: {best.reprojection_error:.1f} px reprojection error")
+    return best
+
+
+def _triangulate_views(name: str, views, missing, iterations: int = 10) -> Triangulated:
+    target_name = name
+    if len(views) < 2:
+        where = f"; not registered: {', '.join(missing)}" if missing else ""
+        return Triangulated(target_name, None, len(views), math.nan,
+                            f"observed in {len(views)} registered image(s), needs 2{where}")
+    rows = []
+    for p, cam, uv, _ in views:
+        xn = cam.cam_from_img(uv[None, :])[0]
+        rows.append(xn[0] * p[2] - p[0])
+        rows.append(xn[1] * p[2] - p[1])
+    a = np.array(rows)
+    x = np.linalg.svd(a)[2][-1]
+    if abs(x[3]) < 1e-12:
+        return Triangulated(target_name, None, len(views), math.nan, "rays are parallel")
+    x = x[:3] / x[3]
+
+    def residuals(pt):
+        res = []
+        for p, cam, uv, _ in views:
+            pc = p[:, :3] @ pt + p[:, 3]
+            if pc[2] <= 0:
+                return None
+            res.append(cam.img_from_cam(pc[None, :], False)[0] - uv)
+        return np.concatenate(res)
+
+    r = residuals(x)
+    if r is None:
+        return Triangulated(target_name, None, len(views), math.nan, "behind a camera")
+    for _ in range(iterations):  # Gauss-Newton with a numeric Jacobian
+        h = 1e-6 * max(1.0, float(np.linalg.norm(x)))
+        jac = []
+        for k in range(3):
+            d = np.zeros(3)
+            d[k] = h
+            rk = residuals(x + d)
+            if rk is None:
+                break
+            jac.append((rk - r) / h)
+        if len(jac) < 3:
+            break
+        j = np.array(jac).T
+        step = np.linalg.lstsq(j, -r, rcond=None)[0]
+        x_new = x + step
+        r_new = residuals(x_new)
+        if r_new is None or np.linalg.norm(r_new) > np.linalg.norm(r):
+            break
+        x, r = x_new, r_new
+        if np.linalg.norm(step) < 1e-10 * max(1.0, float(np.linalg.norm(x))):
+            break
+    err = float(np.sqrt(np.mean((r.reshape(-1, 2) ** 2).sum(1))))  # RMS of the pixel distances
+    return Triangulated(target_name, x, len(views), err)
+
+
+def _apply(m: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    return xyz @ m[:, :3].T + m[:, 3]
+
+
+def georeference(rec: pycolmap.Reconstruction, gcp: GcpFile, control: list[str], check: list[str],
+                 max_error: float | None = None, seed: int = 0) -> dict[str, Any]:
+    """Fit the model to the control points and measure the check points.
+
+    ``max_error`` is the robust fit's inlier threshold in the file's units
+    (default: 2 % of the control points' spread, at least 0.05).  Returns
+    the accuracy record and the 3x4 ``tgt_from_src`` matrix under
+    ``"transform"``."""
+    tri = {n: triangulate(rec, gcp.targets[n]) for n in sorted(set(control) | set(check))}
+    untriangulated = [{"name": n, "reason": t.reason} for n, t in sorted(tri.items()) if t.xyz is None]
+    ctrl = [n for n in control if tri[n].xyz is not None]
+    if len(ctrl) < 3:
+        raise GeoError(f"only {len(ctrl)} control point(s) could be triangulated "
+                       f"({', '.join(ctrl) or 'none'}); the similarity needs 3")
+    src = np.array([tri[n].xyz for n in ctrl])
+    dst = np.array([gcp.targets[n].xyz for n in ctrl])
+    spread = float(np.sqrt(((dst - dst.mean(0)) ** 2).sum(1).mean()))
+    thr = max_error if max_error else max(0.02 * spread, 0.05)
+    inliers = np.ones(len(ctrl), bool)
+    sim = None
+    if len(ctrl) >= 4:
+        ro = pycolmap.RANSACOptions()
+        ro.max_error = thr
+        ro.random_seed = seed
+        found = pycolmap.estimate_sim3d_robust(src, dst, ro)
+        if isinstance(found, dict) and found.get("tgt_from_src") is not None:
+            inliers = np.asarray(found["inlier_mask"], bool)
+            sim = found["tgt_from_src"]
+    if inliers.sum() >= 3:
+        refit = pycolmap.estimate_sim3d(src[inliers], dst[inliers])
+        sim = refit if refit is not None else sim
+    if sim is None:
+        raise GeoError("the similarity transform could not be estimated from the control points")
+    m = np.asarray(sim.matrix(), float)
+
+    def point(n: str) -> dict[str, Any]:
+        t = tri[n]
+        got = _apply(m, t.xyz[None, :])[0]
+        want = gcp.targets[n].xyz
+        return {"name": n, "x": float(got[0]), "y": float(got[1]), "z": float(got[2]),
+                "e_xy": float(math.hypot(got[0] - want[0], got[1] - want[1])), "e_z": float(abs(got[2] - want[2])),
+                "views": t.views, "reprojection_error": t.reprojection_error}
+
+    checks = [point(n) for n in check if tri[n].xyz is not None]
+    controls = [dict(point(n), inlier=bool(inliers[i])) for i, n in enumerate(ctrl)]
+    used = [c for c in controls if c["inlier"]]
+
+    def rmse(items, key):
+        return float(math.sqrt(np.mean([c[key] ** 2 for c in items]))) if items else math.nan
+
+    out = {
+        "control_names": sorted(control), "check_names": sorted(check),
+        "rmse_xy": rmse(checks, "e_xy"), "rmse_z": rmse(checks, "e_z"),
+        "control_rmse_xy": rmse(used, "e_xy"), "control_rmse_z": rmse(used, "e_z"),
+        "check": checks, "control": controls,
+        "rejected_control": [c["name"] for c in controls if not c["inlier"]],
+        "untriangulated": untriangulated, "max_error": thr, "scale": float(sim.scale),
+        "z_meaningful": not gcp.flat_z,
+        "transform": m.tolist(),
+    }
+    if gcp.flat_z:
+        out["note"] = "every target Z in the file is the same, so only XY accuracy means anything"
+    return out
+
+
+def transformed(rec: pycolmap.Reconstruction, matrix: list[list[float]]) -> pycolmap.Reconstruction:
+    """A copy of the model in the georeferenced frame."""
+    m = np.asarray(matrix, float)
+    scale = float(np.cbrt(np.linalg.det(m[:, :3])))
+    sim = pycolmap.Sim3d(scale, pycolmap.Rotation3d(m[:, :3] / scale), m[:, 3])
+    out = pycolmap.Reconstruction(rec)
+    out.transform(sim)
+    return out

@@ -1,0 +1,204 @@
+"""Ground control: the parser, the control/check split, georeferencing with
+check points, DSM and orthophoto on the synthetic survey (known truth), and
+copr's real targets."""
+
+import math
+
+import numpy as np
+import pycolmap
+import pytest
+
+from tiepoint.geo.gcp import GcpError, Observation, Target, parse_gcp, split_targets
+from tiepoint.geo.georeference import georeference, transformed, triangulate
+from tiepoint.geo.raster import NODATA, dsm_and_ortho, dsm_from_points, fill_holes
+
+
+def _write(tmp_path, text, name="gcp_list.txt"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize("header,epsg", [
+    ("+proj=utm +zone=11 +ellps=WGS84 +datum=WGS84 +units=m +no_defs", None),
+    ("EPSG:32611", 32611),
+    ("WGS84 UTM 11N", 32611),
+    ("WGS84 UTM 33S", 32733),
+])
+def test_header_forms(tmp_path, header, epsg):
+    import pyproj
+
+    g = parse_gcp(_write(tmp_path, f"{header}\n1 2 3 10 20 a.jpg gcp1\n"))
+    crs = pyproj.CRS.from_wkt(g.crs_wkt)
+    if epsg:
+        assert crs.to_epsg() == epsg
+    else:
+        assert crs.utm_zone == "11N"
+
+
+def test_lines_comments_tabs_and_unnamed_targets(tmp_path):
+    text = ("EPSG:32611\n# a comment line\n"
+            "100.5\t200.25\t3\t10\t20\tIMG 1.jpg\tgcpA\n"  # tabs: a name with a space
+            "100.5 200.25 3 30 40 IMG_2.jpg gcpA   # trailing comment\n"
+            "\n"
+            "7 8 9 1 2 IMG_3.jpg\n"
+            "7 8 9 5 6 IMG_4.jpg\n"
+            "1 1 1 5 6 IMG_4.jpg\n")
+    g = parse_gcp(_write(tmp_path, text))
+    assert sorted(g.targets) == ["gcpA", "target01", "target02"]
+    a = g.targets["gcpA"]
+    assert a.xyz.tolist() == [100.5, 200.25, 3.0]
+    assert [o.image for o in a.observations] == ["IMG 1.jpg", "IMG_2.jpg"]
+    assert [o.image for o in g.targets["target01"].observations] == ["IMG_3.jpg", "IMG_4.jpg"]
+    assert not g.flat_z
+
+
+@pytest.mark.parametrize("line,why", [
+    ("1 2 3 4 5", "expected 6 or 7 fields"),
+    ("1 2 3 4 5 a.jpg b c", "expected 6 or 7 fields"),
+    ("1 2 x 4 5 a.jpg", "must be numbers"),
+    ("1 2 3 -4 5 a.jpg", "must not be negative"),
+    ("1 2 nan 4 5 a.jpg", "finite"),
+])
+def test_bad_lines_name_the_line(tmp_path, line, why):
+    p = _write(tmp_path, f"EPSG:32611\n1 2 3 4 5 ok.jpg g1\n{line}\n")
+    with pytest.raises(GcpError) as e:
+        parse_gcp(p)
+    assert f"{p}:3:" in str(e.value) and why in str(e.value)
+
+
+def test_bad_files(tmp_path):
+    with pytest.raises(GcpError, match="empty"):
+        parse_gcp(_write(tmp_path, "# nothing\n"))
+    with pytest.raises(GcpError, match=":1: .*not a projection"):
+        parse_gcp(_write(tmp_path, "1 2 3 4 5 a.jpg\n"))
+    with pytest.raises(GcpError, match="no observations"):
+        parse_gcp(_write(tmp_path, "EPSG:32611\n"))
+    with pytest.raises(GcpError, match="other coordinates"):
+        parse_gcp(_write(tmp_path, "EPSG:32611\n1 2 3 4 5 a.jpg g\n1 2 4 4 5 b.jpg g\n"))
+    with pytest.raises(GcpError, match="cannot be read"):
+        parse_gcp(tmp_path / "missing.txt")
+
+
+def _grid_targets(n=3):
+    return {f"t{i}{j}": Target(f"t{i}{j}", np.array([i * 10.0, j * 10.0, 0.0])) for i in range(n) for j in range(n)}
+
+
+def test_split_corners_spread_and_explicit():
+    t = _grid_targets()
+    control, check = split_targets(t, auto="corners")
+    assert len(check) == 4 and set(check) == {"t00", "t02", "t20", "t22"}  # the four corners
+    control, check = split_targets(t, auto="spread")
+    assert len(check) == 4 and len(control) == 5 and not set(check) & set(control)
+    assert split_targets(t, auto="spread") == (control, check)  # seeded: the same split again
+    assert split_targets(t, check=["t11"]) == (sorted(set(t) - {"t11"}), ["t11"])
+    with pytest.raises(ValueError, match="unknown check"):
+        split_targets(t, check=["nope"])
+    # never fewer than three control points
+    assert split_targets(dict(list(t.items())[:4]))[1] == [split_targets(dict(list(t.items())[:4]))[1][0]]
+
+
+def test_dsm_from_points_and_holes():
+    xyz = np.array([[0.1, 0.1, 1.0], [0.2, 0.2, 3.0], [0.15, 0.12, 2.0], [2.5, 2.5, 7.0]])
+    grid, (x0, ytop, res) = dsm_from_points(xyz, resolution=1.0)
+    assert grid.shape == (3, 3) and (x0, ytop) == (0.1, 2.5)
+    assert grid[2, 0] == 2.0  # median of 1, 2, 3 in the bottom-left cell
+    assert grid[0, 2] == 7.0 and (grid == NODATA).sum() == 7
+    assert fill_holes(grid)[1, 1] in (2.0, 7.0) and (fill_holes(grid) != NODATA).all()
+
+
+@pytest.fixture(scope="module")
+def bright_model(experiment):
+    _, _, v = experiment
+    return pycolmap.Reconstruction(v["reference"]["paths"]["models"][0] + "/0")
+
+
+@pytest.mark.slow
+def test_exact_observations_give_near_zero_check_errors(bright_model, survey):
+    g = parse_gcp(survey.root / "gcp_list.txt")
+    control, check = split_targets(g.targets)
+    acc = georeference(bright_model, g, control, check)
+    assert len(acc["check"]) == len(check) and not acc["untriangulated"]
+    # GSD is 0.11 m: the SfM model from exact target pixels puts check points within centimetres
+    assert acc["rmse_xy"] < 0.05 and acc["rmse_z"] < 0.15
+    assert acc["z_meaningful"] and acc["control_rmse_xy"] < 0.05
+
+
+@pytest.mark.slow
+def test_pixel_noise_grows_errors_and_a_wrong_control_point_is_rejected(bright_model, survey):
+    g = parse_gcp(survey.root / "gcp_list.txt")
+    control, check = split_targets(g.targets)
+    exact = georeference(bright_model, g, control, check)
+    rng = np.random.default_rng(0)
+    for t in g.targets.values():
+        t.observations = [Observation(o.image, o.x + rng.normal(0, 3), o.y + rng.normal(0, 3), o.line)
+                          for o in t.observations]
+    noisy = georeference(bright_model, g, control, check)
+    assert noisy["rmse_xy"] > exact["rmse_xy"] and noisy["rmse_z"] > exact["rmse_z"]
+    assert noisy["rmse_xy"] < 1.0
+    g = parse_gcp(survey.root / "gcp_list.txt")
+    g.targets[control[0]].xyz = g.targets[control[0]].xyz + np.array([15.0, -10.0, 5.0])  # a typo in the file
+    bad = georeference(bright_model, g, control, check)
+    assert bad["rejected_control"] == [control[0]]
+    assert bad["rmse_xy"] < 0.1
+
+
+@pytest.mark.slow
+def test_untriangulated_targets_are_listed_with_reasons(bright_model, survey):
+    g = parse_gcp(survey.root / "gcp_list.txt")
+    name = sorted(g.targets)[0]
+    g.targets[name].observations = g.targets[name].observations[:1]
+    t = triangulate(bright_model, g.targets[name])
+    assert t.xyz is None and "needs 2" in t.reason
+    control, check = split_targets(g.targets, check=[name])
+    acc = georeference(bright_model, g, control, check)
+    assert acc["untriangulated"] == [{"name": name, "reason": t.reason}]
+    assert math.isnan(acc["rmse_xy"])
+
+
+@pytest.mark.slow
+def test_dsm_matches_terrain_and_orthophoto_lands_on_the_ground(bright_model, survey, tmp_path):
+    import rasterio
+
+    g = parse_gcp(survey.root / "gcp_list.txt")
+    control, check = split_targets(g.targets)
+    acc = georeference(bright_model, g, control, check)
+    geo = transformed(bright_model, acc["transform"])
+    r = dsm_and_ortho(geo, survey.bright, tmp_path, g.crs_wkt)
+    truth = np.load(survey.root / "terrain.npz")
+    with rasterio.open(r["dsm"]) as d:
+        dsm = d.read(1)
+        rows, cols = np.nonzero(dsm != d.nodata)
+        xs, ys = rasterio.transform.xy(d.transform, rows, cols)
+        assert d.crs is not None and d.nodata == NODATA
+    tr = (np.array(xs) - float(truth["x0"])) / float(truth["res"])
+    tc = (float(truth["y_top"]) - np.array(ys)) / float(truth["res"])
+    inside = (tr >= 0) & (tr < truth["height"].shape[1] - 1) & (tc >= 0) & (tc < truth["height"].shape[0] - 1)
+    true_z = truth["height"][tc[inside].astype(int), tr[inside].astype(int)]
+    err = np.abs(dsm[rows[inside], cols[inside]] - true_z)
+    assert np.median(err) < 0.25  # metres, on 8 m of relief, from the sparse cloud
+    assert r["dsm_resolution_cm"] > 0
+    with rasterio.open(r["orthophoto"]) as o:
+        img = np.moveaxis(o.read(), 0, 2)
+        tf = o.transform
+        res = tf.a
+    # each target is a black/white quadrant pattern: NW and SE white, NE and SW black
+    hits = 0
+    for t in g.targets.values():
+        row, col = rasterio.transform.rowcol(tf, t.xyz[0], t.xyz[1])
+        q = max(1, int(0.35 / res))
+        if not (q <= row < img.shape[0] - q and q <= col < img.shape[1] - q) or img[row, col, 3] == 0:
+            continue
+        grey = img[..., :3].mean(2)
+        # quadrant windows one pixel clear of the centre pixel (0.11 m: the placement tolerance)
+        ne, sw = grey[row - q - 1:row - 1, col + 2:col + q + 2].mean(), grey[row + 2:row + q + 2, col - q - 1:col - 1].mean()
+        nw, se = grey[row - q - 1:row - 1, col - q - 1:col - 1].mean(), grey[row + 2:row + q + 2, col + 2:col + q + 2].mean()
+        assert min(nw, se) > max(ne, sw) + 60, t.name
+        hits += 1
+    assert hits >= len(g.targets) - 1
+
+
+def test_copr_targets_and_flat_z(shared):
+    g = parse_gcp(shared("copr", "gcp_list.txt"))
+    assert len(g.targets) == 10 and sum(len(t.observations) for t in g.targets.values()) == 27
+    assert g.flat_z
