@@ -46,7 +46,8 @@ def survey(tmp_path_factory):
 @pytest.fixture(scope="session")
 def experiment(survey, tmp_path_factory):
     """One real experiment on the survey: original, CLAHE, one threshold
-    control and the bright renders as reference, against the true poses."""
+    control and the bright renders as reference, against the true poses,
+    georeferenced on the survey's targets."""
     import pycolmap
 
     from tiepoint.experiment.compare import Experiment, ExperimentOptions
@@ -54,6 +55,6 @@ def experiment(survey, tmp_path_factory):
     pycolmap.logging.minloglevel = 2
     ws = tmp_path_factory.mktemp("ws")
     opts = ExperimentOptions(methods=["clahe"], thresholds=[0.002], reference_images=survey.bright,
-                             reference_model=survey.truth, jobs=2)
+                             reference_model=survey.truth, gcp=survey.root / "gcp_list.txt", jobs=2)
     doc = Experiment(survey.dark, ws, opts).run(command="pytest")
     return ws, doc, {v["name"]: v for v in doc["variants"]}

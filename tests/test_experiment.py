@@ -39,6 +39,14 @@ def test_results_json_interface(experiment):
                     "track_length", "reprojection_error", "unregistered", "seconds"):
             assert key in x, key
     assert on_disk["control"] == "sift-0.002" and v["sift-0.002"]["kind"] == "control"
+    for x in on_disk["variants"]:  # the georeferencing interface
+        a = x["accuracy"]
+        for key in ("rmse_xy", "rmse_z", "control_rmse_xy", "control_rmse_z", "check", "untriangulated",
+                    "dsm", "orthophoto", "dsm_resolution_cm"):
+            assert key in a, key
+        assert {"name", "e_xy", "e_z"} <= set(a["check"][0])
+        assert a["rmse_xy"] < 0.1  # metres, on a survey with a GSD of 0.11 m
+    assert on_disk["gcp"]["check"] and on_disk["gcp"]["split"] == "corners"
     assert "Table 4" in (ws / "tables.md").read_text()
 
 
@@ -78,11 +86,13 @@ def test_same_seed_same_numbers_and_resume(experiment, survey):
     ws, doc, v = experiment
     again = Experiment(survey.dark, ws, ExperimentOptions(methods=["clahe"], thresholds=[0.002],
                                                           reference_images=survey.bright,
-                                                          reference_model=survey.truth, jobs=1)).run()
+                                                          reference_model=survey.truth,
+                                                          gcp=survey.root / "gcp_list.txt", jobs=1)).run()
     for a, b in zip(doc["variants"], again["variants"]):
         for key in ("matches", "registered", "points3D", "observations", "reprojection_error"):
             assert a[key] == b[key]
-        assert b["run_colmap_seconds"] == 0.0  # every stage was up to date
+        assert b["run_colmap_seconds"] == 0.0 and b["geo_run_seconds"] == 0.0  # every stage was up to date
+        assert a["accuracy"]["rmse_xy"] == b["accuracy"]["rmse_xy"]
 
 
 def test_fresh_run_is_bit_identical(survey, tmp_path, experiment):

@@ -33,6 +33,10 @@ def test_numbers_equal_results_json(report):
             assert want is None or (isinstance(want, float) and math.isnan(want))
         else:
             assert float(value) == pytest.approx(want, rel=0, abs=0), (name, key)
+    acc = re.findall(r'data-variant="([^"]+)" data-acc="([^"]+)" class="[^"]*" data-value="([^"]*)"', text)
+    assert len(acc) == len(by) * 5
+    for name, key, value in acc:
+        assert float(value) == by[name]["accuracy"][key], (name, key)
     assert doc["summary"]["text"] in text.replace("&#x27;", "'")
     assert doc["report"]["seconds"] > 0
 
@@ -42,7 +46,8 @@ def test_self_contained(report):
     assert not re.search(r'(src|href)\s*=\s*["\'](?!data:)', text)  # every src/href is a data URI
     assert "http://" not in text.split("<pre>")[0] and "https://" not in text
     assert text.count("<img ") >= 6
-    for section in ("Summary", "Reconstruction", "Image quality", "Before and after", "Per image",
+    for section in ("Summary", "Reconstruction", "Image quality", "Before and after",
+                    "Check points, DSM and orthophoto", "Per image",
                     "Sparse clouds", "Reproduce"):
         assert f"<h2>{section}</h2>" in text
 

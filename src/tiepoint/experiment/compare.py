@@ -200,6 +200,7 @@ class Experiment:
         rec = v.done(f"geo-{seed}", key)
         if rec is not None:
             return rec["accuracy"]
+        t0 = time.perf_counter()
         if not models:
             acc: dict[str, Any] = {"error": "no model to georeference"}
         else:
@@ -220,6 +221,7 @@ class Experiment:
                 self.log(f"  {spec.name}: check points RMSE XY {acc['rmse_xy']:.3f}, Z {acc['rmse_z']:.3f}; "
                          f"DSM {acc.get('dsm_resolution_cm', float('nan')):.1f} cm/px")
         v.record(f"geo-{seed}", key, accuracy=acc)
+        self._geo_seconds += time.perf_counter() - t0
         return acc
 
     def _sfm(self, spec: VariantSpec) -> R.SfmOptions:
@@ -231,6 +233,7 @@ class Experiment:
         v = self.ws.variant(spec.name)
         v.root.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
+        self._geo_seconds = 0.0
         seconds: dict[str, float] = {"enhance": 0.0, "extract": 0.0, "match": 0.0, "map": 0.0}
         image_dir = spec.source
         names = self.names if spec.kind != "reference" else [str(p.relative_to(spec.source))
@@ -318,6 +321,7 @@ class Experiment:
         # this run only (stages skipped on a resume cost nothing here)
         out["run_seconds"] = time.perf_counter() - t0
         out["run_colmap_seconds"] = seconds["extract"] + seconds["match"] + seconds["map"]
+        out["geo_run_seconds"] = self._geo_seconds
         out["paths"] = {"images": str(image_dir), "database": str(v.database),
                         "models": [str(v.sparse(r["seed"])) for r in repeats],
                         "ply": [str(v.ply(r["seed"])) for r in repeats if v.ply(r["seed"]).exists()]}
@@ -348,7 +352,8 @@ class Experiment:
         colmap = sum(r["run_colmap_seconds"] for r in results)
         enhance = sum(r["enhance_seconds"] for r in results if r["run_colmap_seconds"] > 0)
         busy = sum(r["run_seconds"] for r in results) + (total - t_variants)
-        own = busy - colmap
+        geo = sum(r.get("geo_run_seconds", 0.0) for r in results)
+        own = busy - colmap - geo
         doc = {
             "tiepoint": __version__, "versions": versions(), "images": str(self.images), "command": command,
             "options": self.opts.todict(), "control": control, "variants": results,
@@ -359,6 +364,7 @@ class Experiment:
                 "z_meaningful": not self.gcp.flat_z},
             "summary": summarise(results, control),
             "timing": {"wall_seconds": total, "jobs": jobs, "busy_seconds": busy, "colmap_seconds": colmap,
+                       "georeference_seconds": geo,
                        "enhance_seconds": enhance, "other_seconds": max(own - enhance, 0.0),
                        "overhead_fraction": own / busy if busy else 0.0,
                        "other_fraction": max(own - enhance, 0.0) / busy if busy else 0.0},

@@ -104,6 +104,7 @@ def tables_markdown(doc: dict[str, Any]) -> str:
     lines += ["", "## Where the time went", "",
               f"Wall time {t['wall_seconds']:.1f} s with {t['jobs']} variant(s) at a time; of "
               f"{t['busy_seconds']:.1f} s of work, COLMAP took {t['colmap_seconds']:.1f} s, the enhancement "
-              f"{t['enhance_seconds']:.1f} s and everything else (I/O, statistics, PLY, JSON) "
+              f"{t['enhance_seconds']:.1f} s, georeferencing with DSM and orthophoto "
+              f"{t.get('georeference_seconds', 0.0):.1f} s and everything else (I/O, statistics, PLY, JSON) "
               f"{t['other_seconds']:.1f} s ({100 * t['other_fraction']:.1f} %).", ""]
     return "\n".join(lines)

@@ -214,6 +214,60 @@ def _clouds(vs: list[dict[str, Any]]) -> str:
     return "\n".join(out)
 
 
+def _accuracy(doc: dict[str, Any]) -> str:
+    import rasterio
+
+    g = doc["gcp"]
+    vs = [v for v in doc["variants"] if v.get("accuracy")]
+    truth: dict[str, Any] = {}
+    try:
+        from ..geo.gcp import parse_gcp
+
+        truth = {n: t.xyz for n, t in parse_gcp(g["file"]).targets.items()}
+    except Exception:  # the file moved: the table still stands
+        truth = {}
+    out = [f"<p>Ground control <code>{_esc(g['file'])}</code>, {g['targets']} targets; control: "
+           f"{_esc(', '.join(g['control']))}; check: {_esc(', '.join(g['check']) or 'none')} ({_esc(g['split'])}). "
+           "Control residuals are fit residuals; only the check points measure accuracy.</p>"]
+    if not g["z_meaningful"]:
+        out.append("<p class='warn'>Every target Z in the file is the same: only XY accuracy means anything "
+                   "here, and the Z figures are shown for completeness.</p>")
+    rows = ["<table id='accuracy'><tr><th>Variant</th><th>Check RMSE XY</th><th>Check RMSE Z</th>"
+            "<th>Control RMSE XY</th><th>Control RMSE Z</th><th>DEM (cm/px)</th><th>Not triangulated</th></tr>"]
+    for v in vs:
+        a = v["accuracy"]
+        if "error" in a:
+            rows.append(f"<tr><th>{_esc(v['name'])}</th><td colspan='6'>{_esc(a['error'])}</td></tr>")
+            continue
+        cells = "".join(_cell(a.get(k), d).replace("<td ", f'<td data-variant="{_esc(v["name"])}" data-acc="{k}" ', 1)
+                        for k, d in (("rmse_xy", 3), ("rmse_z", 3), ("control_rmse_xy", 3), ("control_rmse_z", 3),
+                                     ("dsm_resolution_cm", 1)))
+        miss = "; ".join(f"{u['name']}: {u['reason']}" for u in a.get("untriangulated", []))
+        rows.append(f"<tr><th>{_esc(v['name'])}</th>{cells}<td>{_esc(miss)}</td></tr>")
+    rows.append("</table>")
+    out.append("\n".join(rows))
+    figs = []
+    for v in vs:
+        a = v["accuracy"]
+        if "error" in a:
+            continue
+        figs.append("<div class='figs'>")
+        if truth:
+            figs.append(f"<figure>{_img(plots.error_vectors(a['check'], truth, v['name'], a.get('control')), 'image/png', 'errors')}"
+                        f"<figcaption>{_esc(v['name'])}: check point errors</figcaption></figure>")
+        for key, label in (("dsm", "DSM"), ("orthophoto", "orthophoto")):
+            path = a.get(key)
+            if path and Path(path).exists():
+                with rasterio.open(path) as src:
+                    data = src.read(1) if src.count == 1 else np.moveaxis(src.read(), 0, 2)
+                    thumb = plots.raster_thumb(data, src.nodata)
+                figs.append(f"<figure>{_img(thumb, 'image/png', label)}<figcaption>{_esc(v['name'])}: {label}"
+                            + (f" ({a['dsm_resolution_cm']:.1f} cm/px)" if key == "dsm" else "") + "</figcaption></figure>")
+        figs.append("</div>")
+    out.append("\n".join(figs))
+    return "\n".join(out)
+
+
 def build_report(workspace: str | Path) -> Path:
     """Write ``report.html`` into the workspace and return its path."""
     t0 = time.perf_counter()
@@ -250,6 +304,8 @@ def build_report(workspace: str | Path) -> Path:
     sample = _sample_name(doc)
     if sample and enhanced:
         parts += ["<h2>Before and after</h2>", _method_samples(doc, sample)]
+    if doc.get("gcp"):
+        parts += ["<h2>Check points, DSM and orthophoto</h2>", _accuracy(doc)]
     parts += ["<h2>Per image</h2>", "<p>Keypoints per image; green: registered in the largest model, red: not. "
               "An image red under <i>original</i> and green under a method was rescued by it.</p>",
               _per_image_table(vs)]

@@ -102,3 +102,60 @@ def cloud_views(xyz: np.ndarray, rgb: np.ndarray, centres: np.ndarray, title: st
         ax.set_facecolor("#f3f4f6")
     fig.tight_layout()
     return _png(fig)
+
+
+def error_vectors(points: list[dict[str, Any]], truth: dict[str, Any], title: str, control: list[dict] | None = None) -> bytes:
+    """Check point error vectors on the block: arrows from the surveyed
+    position to the georeferenced one, scaled so the largest is visible;
+    control points as grey squares."""
+    fig, ax = plt.subplots(figsize=(4.6, 4.0))
+    if not points:
+        ax.text(0.5, 0.5, "no check point", ha="center", va="center")
+        ax.set_axis_off()
+        return _png(fig)
+    xy = np.array([truth[p["name"]][:2] for p in points])
+    d = np.array([[p["x"] - truth[p["name"]][0], p["y"] - truth[p["name"]][1]] for p in points])
+    span = float(np.ptp(np.vstack([xy] + ([np.array([truth[c["name"]][:2] for c in control])] if control else [])),
+                        axis=0).max()) or 1.0
+    biggest = float(np.linalg.norm(d, axis=1).max()) or 1.0
+    k = 0.15 * span / biggest
+    if control:
+        cxy = np.array([truth[c["name"]][:2] for c in control])
+        ax.scatter(cxy[:, 0], cxy[:, 1], marker="s", c="#9ca3af", label="control")
+    ax.scatter(xy[:, 0], xy[:, 1], c="#2563eb", label="check")
+    ax.quiver(xy[:, 0], xy[:, 1], d[:, 0] * k, d[:, 1] * k, angles="xy", scale_units="xy", scale=1, color="#dc2626",
+              width=0.006)
+    for (x, y), p in zip(xy, points):
+        ax.annotate(f"{p['name']} {p['e_xy']:.2f}", (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title(f"{title}: XY errors x{k:.0f}", fontsize=9)
+    ax.tick_params(labelsize=7)
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    return _png(fig)
+
+
+def raster_thumb(data: np.ndarray, nodata: float | None = None, max_side: int = 420) -> bytes:
+    """A DSM (coloured by height, nodata transparent-grey) or an RGB(A)
+    orthophoto as a small PNG."""
+    import cv2
+
+    if data.ndim == 2:
+        valid = data != nodata if nodata is not None else np.isfinite(data)
+        lo, hi = (np.percentile(data[valid], [2, 98]) if valid.any() else (0.0, 1.0))
+        norm = np.clip((data - lo) / max(hi - lo, 1e-9), 0, 1)
+        rgb = (plt.get_cmap("terrain")(norm)[..., :3] * 255).astype(np.uint8)
+        rgb[~valid] = 230
+    else:
+        rgb = data[..., :3].copy()
+        if data.shape[2] == 4:
+            rgb[data[..., 3] == 0] = 230
+    h, w = rgb.shape[:2]
+    s = min(1.0, max_side / max(h, w))
+    interp = cv2.INTER_AREA if data.ndim == 3 else cv2.INTER_NEAREST
+    if s < 1:
+        rgb = cv2.resize(rgb, (max(1, round(w * s)), max(1, round(h * s))), interpolation=interp)
+    elif data.ndim == 2 and max(h, w) < max_side:
+        f = max_side // max(h, w)
+        rgb = cv2.resize(rgb, (w * f, h * f), interpolation=cv2.INTER_NEAREST)
+    return cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))[1].tobytes()
