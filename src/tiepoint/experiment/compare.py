@@ -278,7 +278,7 @@ class Experiment:
             if done and out.is_dir():
                 models = R.load_models(out)
             else:
-                models, dt = R.timed(R.map_images, v.database, image_dir, out, sfm, seed)
+                models, dt = R.timed(R.incremental_mapping, v.database, image_dir, out, sfm, seed)
                 seconds["map"] += dt
                 if spec.kind == "enhanced" and self.opts.colours == "original":
                     for i_m, m in enumerate(models):
@@ -500,17 +500,21 @@ def summarise(results: list[dict[str, Any]], control: str | None) -> dict[str, A
     orig = next(r for r in results if r["kind"] == "original")
     enh = [r for r in results if r["kind"] == "enhanced"]
     ctrl = next((r for r in results if r["name"] == control), None)
+
+    def n(x: float) -> str:
+        return f"{x:,.0f}" if float(x).is_integer() or abs(x) >= 10 else f"{x:.1f}"
+
     if enh:
         best = max(enh, key=_rank)
-        lines.append(f"Best enhancement: {best['name']} registers {best['registered']} of {best['images']} images "
-                     f"with {best['points3D']} points, against {orig['registered']} with {orig['points3D']} "
+        lines.append(f"Best enhancement: {best['name']} registers {n(best['registered'])} of {best['images']} images "
+                     f"with {n(best['points3D'])} points, against {n(orig['registered'])} with {n(orig['points3D'])} "
                      f"for the original images.")
         if ctrl is not None:
             if _rank(ctrl) >= _rank(best):
                 lines.append(f"The threshold control ({ctrl['name']}: the original images with a lower SIFT "
-                             f"threshold) did as well or better: {ctrl['registered']} images, {ctrl['points3D']} "
-                             f"points. On this set the enhancement does not earn its keep.")
+                             f"threshold) did as well or better: {n(ctrl['registered'])} images, "
+                             f"{n(ctrl['points3D'])} points. On this set the enhancement does not earn its keep.")
             else:
-                lines.append(f"The threshold control ({ctrl['name']}) registers {ctrl['registered']} images with "
-                             f"{ctrl['points3D']} points: the enhancement beats it.")
+                lines.append(f"The threshold control ({ctrl['name']}) registers {n(ctrl['registered'])} images with "
+                             f"{n(ctrl['points3D'])} points: the enhancement beats it.")
     return {"winners": wins, "text": " ".join(lines)}

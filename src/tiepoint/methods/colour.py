@@ -142,12 +142,3 @@ def grey8(image: np.ndarray) -> np.ndarray:
     else:
         K.grey_plane(np.ascontiguousarray(colour), scale, out)
     return out
-
-
-def rgb8(image: np.ndarray) -> np.ndarray:
-    """The image as float32 values on the 0-255 scale, alpha dropped (for the
-    colour metrics, which are defined on 8-bit values)."""
-    check_image(image)
-    colour, _ = split_alpha(image)
-    f = to_float(colour)
-    return f * np.float32(255.0)

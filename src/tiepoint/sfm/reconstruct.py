@@ -126,7 +126,7 @@ def has_gps(database: Path) -> bool:
         db.close()
 
 
-def map_images(database: Path, image_dir: Path, out_dir: Path, opts: SfmOptions,
+def incremental_mapping(database: Path, image_dir: Path, out_dir: Path, opts: SfmOptions,
                seed: int) -> list[pycolmap.Reconstruction]:
     """Incremental mapping; the models, largest first, are written to
     ``out_dir/0``, ``out_dir/1`` ..."""
