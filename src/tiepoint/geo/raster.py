@@ -124,33 +124,45 @@ def orthophoto(rec: pycolmap.Reconstruction, image_dir: Path, dsm: np.ndarray, g
     gx, gy = np.meshgrid(xs, ys)
     # a local origin keeps float precision with UTM coordinates
     origin = np.array([xs.mean(), ys.mean(), float(np.median(z))])
-    px = (gx - origin[0]).ravel()
-    py = (gy - origin[1]).ravel()
-    pz = (z - origin[2]).ravel()
-    n = px.size
-    best_cos = np.full(n, -1.0)
-    best_img = np.full(n, -1, np.int64)
-    best_uv = np.zeros((n, 2), np.float32)
+    px2, py2, pz2 = gx - origin[0], gy - origin[1], z - origin[2]
+    n = w * h
+    best_cos = np.full((h, w), -1.0)
+    best_img = np.full((h, w), -1, np.int64)
+    best_uv = np.zeros((h, w, 2), np.float32)
     images = [rec.image(i) for i in sorted(rec.reg_image_ids())]
-    pc = np.empty((n, 3))
+    relief = float(pz2.max() - pz2.min())
     for k, im in enumerate(images):
         m = np.asarray(im.cam_from_world().matrix(), float)
+        cam = rec.camera(im.camera_id)
+        c = np.asarray(im.projection_center(), float) - origin
+        win = _footprint_window(m, cam, c, float(np.median(pz2)), relief, xs - origin[0], ys - origin[1])
+        if win is None:
+            continue
+        r0, r1, c0, c1 = win
+        px, py, pz = px2[r0:r1, c0:c1].ravel(), py2[r0:r1, c0:c1].ravel(), pz2[r0:r1, c0:c1].ravel()
         t_local = m[:, :3] @ origin + m[:, 3]  # cam_from_world applied to world = local + origin
+        pc = np.empty((px.size, 3))
         for r in range(3):  # column by column: a skinny matmul is slow with some BLAS builds
             pc[:, r] = m[r, 0] * px + m[r, 1] * py + m[r, 2] * pz + t_local[r]
         front = pc[:, 2] > 1e-9
-        cam = rec.camera(im.camera_id)
-        uv = np.full((n, 2), -1.0)
+        uv = np.full((px.size, 2), -1.0)
         if front.any():
             uv[front] = cam.img_from_cam(pc[front], False)
         inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height - 1)
-        c = np.asarray(im.projection_center(), float) - origin
         rx, ry, rz = c[0] - px, c[1] - py, c[2] - pz
         cos = rz / np.maximum(np.sqrt(rx * rx + ry * ry + rz * rz), 1e-12)
-        better = inside & (cos > best_cos)
-        best_cos[better] = cos[better]
-        best_img[better] = k
-        best_uv[better] = uv[better]
+        bc = best_cos[r0:r1, c0:c1].reshape(-1)
+        better = inside & (cos > bc)
+        bc[better] = cos[better]
+        best_cos[r0:r1, c0:c1] = bc.reshape(r1 - r0, c1 - c0)
+        bi = best_img[r0:r1, c0:c1].reshape(-1)
+        bi[better] = k
+        best_img[r0:r1, c0:c1] = bi.reshape(r1 - r0, c1 - c0)
+        bu = best_uv[r0:r1, c0:c1].reshape(-1, 2)
+        bu[better] = uv[better]
+        best_uv[r0:r1, c0:c1] = bu.reshape(r1 - r0, c1 - c0, 2)
+    best_img = best_img.reshape(-1)
+    best_uv = best_uv.reshape(-1, 2)
     out = np.zeros((n, 4), np.uint8)
     for k, im in enumerate(images):
         sel = np.flatnonzero(best_img == k)
@@ -170,6 +182,32 @@ def orthophoto(rec: pycolmap.Reconstruction, image_dir: Path, dsm: np.ndarray, g
         out[sel, :3] = sampled.reshape(-1, 3)[:n]
         out[sel, 3] = 255
     return out.reshape(h, w, 4), (x0, ytop, res)
+
+
+def _footprint_window(m: np.ndarray, cam, centre: np.ndarray, ground: float, relief: float,
+                      xs: np.ndarray, ys: np.ndarray) -> tuple[int, int, int, int] | None:
+    """Rows and columns of the grid that an image can see: its corners'
+    rays cut the mean ground plane, widened by the relief; the whole grid
+    where a ray misses the ground (an oblique view)."""
+    r = m[:, :3]
+    corners = np.array([[0, 0], [cam.width, 0], [0, cam.height], [cam.width, cam.height],
+                        [cam.width / 2, cam.height / 2]], float)
+    rays = np.c_[cam.cam_from_img(corners), np.ones(len(corners))] @ r  # world directions (R^T d)
+    whole = (0, len(ys), 0, len(xs))
+    if (rays[:, 2] >= -1e-9).any():
+        return whole
+    t = (ground - centre[2]) / rays[:, 2]
+    gx, gy = centre[0] + t * rays[:, 0], centre[1] + t * rays[:, 1]
+    height = max(centre[2] - ground, 1e-9)
+    pad = relief * max(float(np.hypot(gx - centre[0], gy - centre[1]).max()) / height, 1.0) + 2 * abs(xs[1] - xs[0])
+    x0, x1, y0, y1 = gx.min() - pad, gx.max() + pad, gy.min() - pad, gy.max() + pad
+    c0, c1 = int(np.searchsorted(xs, x0)), int(np.searchsorted(xs, x1)) + 1
+    r0, r1 = int(np.searchsorted(-ys, -y1)), int(np.searchsorted(-ys, -y0)) + 1
+    c0, r0 = max(c0, 0), max(r0, 0)
+    c1, r1 = min(c1, len(xs)), min(r1, len(ys))
+    if c1 <= c0 or r1 <= r0:
+        return None
+    return r0, r1, c0, c1
 
 
 def ground_sampling_distance(rec: pycolmap.Reconstruction, ground_z: float) -> float:
