@@ -113,3 +113,45 @@ def test_metrics_dict_layout():
     assert {"entropy", "sd", "fuzziness", "colorfulness", "edge_count", "edge_density"} <= set(m["original"])
     m = all_metrics(a, a)
     assert m["psnr"] == math.inf and m["mse"] == 0 and m["ambe"] == 0
+
+
+def test_pair_pass_equals_separate_measures(natural):
+    from tiepoint import enhance
+    from tiepoint.metrics import image_metrics
+
+    out = enhance(natural, "proposed")
+    m = all_metrics(natural, out)
+    for side, img in (("original", natural), ("enhanced", out)):
+        alone = image_metrics(img)
+        for k, v in alone.items():
+            assert m[side][k] == pytest.approx(v, rel=1e-12, abs=1e-12), (side, k)
+    assert m["mse"] == pytest.approx(mse(natural, out), rel=1e-12)
+    # and the 16-bit path agrees with the 8-bit one on the same values
+    m16 = all_metrics(natural.astype(np.uint16) * 257, out.astype(np.uint16) * 257)
+    assert m16["mse"] == pytest.approx(m["mse"], rel=1e-9)
+    assert m16["enhanced"]["colorfulness"] == pytest.approx(m["enhanced"]["colorfulness"], rel=1e-9)
+    assert m16["enhanced"]["entropy"] == pytest.approx(m["enhanced"]["entropy"], rel=1e-9)
+
+
+@pytest.mark.parametrize("shape", [(120, 160), (7, 5), (1, 9), (40, 1)])
+def test_edges_equal_a_direct_reference(shape):
+    """The fused kernel against the definition written out with OpenCV's
+    filter2D and NumPy (the implementation this project had first)."""
+    import cv2
+
+    rng = np.random.default_rng(5)
+    g = (rng.random(shape) * 255).astype(np.uint8)
+    if min(shape) > 2:
+        g = cv2.GaussianBlur(g, (3, 3), 1)
+    f = g.astype(np.float32) / 255
+    ky = np.array([[1, 2, 1], [0, 0, 0], [-1, -2, -1]], np.float32) / 8
+    by = cv2.filter2D(f, cv2.CV_32F, ky, borderType=cv2.BORDER_REPLICATE)
+    bx = cv2.filter2D(f, cv2.CV_32F, np.ascontiguousarray(ky.T), borderType=cv2.BORDER_REPLICATE)
+    b = (bx.astype(np.float64) * 2040) ** 2 + (by.astype(np.float64) * 2040) ** 2
+    b = np.round(b)  # undo float32 rounding: the sums are integers on 0-255 levels
+    e = b > (0.02 * 2040) ** 2
+    p = np.pad(b, 1, mode="edge")
+    left, right, up, down = p[1:-1, :-2], p[1:-1, 2:], p[:-2, 1:-1], p[2:, 1:-1]
+    ax, ay = np.abs(np.round(bx * 2040)), np.abs(np.round(by * 2040))
+    ref = e & (((ax >= ay) & (b > left) & (b >= right)) | ((ay >= ax) & (b > up) & (b >= down)))
+    assert np.array_equal(sobel_edges(g), ref)

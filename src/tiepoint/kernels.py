@@ -175,6 +175,43 @@ def colour_stats8(img):
 
 
 @nb.njit(**_JIT)
+def pair_stats8(a, b):
+    """:func:`colour_stats8` of two same-shape uint8 RGB images and the
+    exact sum of their squared differences, in one pass over both."""
+    h, w, _ = a.shape
+    ha = np.zeros(256, np.int64)
+    hb = np.zeros(256, np.int64)
+    sa = np.zeros(4, np.int64)
+    sb = np.zeros(4, np.int64)
+    ssd = 0
+    for i in range(h):
+        for j in range(w):
+            r = np.int64(a[i, j, 0])
+            g = np.int64(a[i, j, 1])
+            bb = np.int64(a[i, j, 2])
+            r2 = np.int64(b[i, j, 0])
+            g2 = np.int64(b[i, j, 1])
+            b2 = np.int64(b[i, j, 2])
+            ha[(IWR * r + IWG * g + IWB * bb + 500000) // 1000000] += 1
+            hb[(IWR * r2 + IWG * g2 + IWB * b2 + 500000) // 1000000] += 1
+            rg = r - g
+            yb = r + g - 2 * bb
+            sa[0] += rg
+            sa[1] += rg * rg
+            sa[2] += yb
+            sa[3] += yb * yb
+            rg = r2 - g2
+            yb = r2 + g2 - 2 * b2
+            sb[0] += rg
+            sb[1] += rg * rg
+            sb[2] += yb
+            sb[3] += yb * yb
+            d0, d1, d2 = r - r2, g - g2, bb - b2
+            ssd += d0 * d0 + d1 * d1 + d2 * d2
+    return ha, sa, hb, sb, ssd
+
+
+@nb.njit(**_JIT)
 def sum_sq_diff8(a, b):
     """Exact sum of squared differences of two uint8 arrays."""
     fa = a.reshape(-1)
@@ -218,19 +255,24 @@ def sum_sq_diff(a, b, scale):
 
 
 @nb.njit(**_JIT)
-def _sobel_row(g, i, bb, bx2, by2):
-    """b, bx^2 and by^2 of row ``i`` (integer arithmetic, replicated borders)."""
+def _sobel_row(g, i, bb, bx2, by2, sm, df):
+    """b, bx^2 and by^2 of row ``i`` (integer arithmetic, replicated
+    borders), separably: column sums ``sm = r0 + 2 r1 + r2`` and
+    differences ``df = r0 - r2`` first, then across the row."""
     h, w = g.shape
     r0 = g[max(i - 1, 0)]
     r1 = g[i]
     r2 = g[min(i + 1, h - 1)]
     for j in range(w):
+        a = np.int32(r0[j])
+        c = np.int32(r2[j])
+        sm[j] = a + 2 * np.int32(r1[j]) + c
+        df[j] = a - c
+    for j in range(w):
         j0 = j - 1 if j > 0 else 0
         j2 = j + 1 if j < w - 1 else w - 1
-        gx = (np.int32(r0[j0]) + 2 * np.int32(r1[j0]) + np.int32(r2[j0])) - \
-             (np.int32(r0[j2]) + 2 * np.int32(r1[j2]) + np.int32(r2[j2]))
-        gy = (np.int32(r0[j0]) + 2 * np.int32(r0[j]) + np.int32(r0[j2])) - \
-             (np.int32(r2[j0]) + 2 * np.int32(r2[j]) + np.int32(r2[j2]))
+        gx = sm[j0] - sm[j2]
+        gy = df[j0] + 2 * df[j] + df[j2]
         bx2[j] = gx * gx
         by2[j] = gy * gy
         bb[j] = gx * gx + gy * gy
@@ -249,7 +291,9 @@ def sobel_thin(g, cutoff, thinning, out):
     bb = np.zeros((3, w), np.int32)
     bx2 = np.zeros((3, w), np.int32)
     by2 = np.zeros((3, w), np.int32)
-    _sobel_row(g, 0, bb[1], bx2[1], by2[1])
+    sm = np.zeros(w, np.int32)
+    df = np.zeros(w, np.int32)
+    _sobel_row(g, 0, bb[1], bx2[1], by2[1], sm, df)
     bb[0, :] = bb[1, :]
     count = 0
     for i in range(h):
@@ -257,7 +301,7 @@ def sobel_thin(g, cutoff, thinning, out):
         prev = i % 3
         nxt = (i + 2) % 3
         if i + 1 < h:
-            _sobel_row(g, i + 1, bb[nxt], bx2[nxt], by2[nxt])
+            _sobel_row(g, i + 1, bb[nxt], bx2[nxt], by2[nxt], sm, df)
         else:
             bb[nxt, :] = bb[cur, :]
         bc = bb[cur]

@@ -40,6 +40,13 @@ def _colour(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(colour)
 
 
+def _cm(s_rg: float, s_rg2: float, s_yb: float, s_yb2: float, n: int) -> float:
+    m_rg, m_yb = s_rg / n, s_yb / n
+    v_rg = max(s_rg2 / n - m_rg ** 2, 0.0)
+    v_yb = max(s_yb2 / n - m_yb ** 2, 0.0)
+    return math.sqrt(v_rg + v_yb) + 0.3 * math.sqrt(m_rg ** 2 + m_yb ** 2)
+
+
 def _stats(image: np.ndarray) -> tuple[np.ndarray, float]:
     """One pass: grey histogram and colourfulness."""
     c = _colour(image)
@@ -49,11 +56,7 @@ def _stats(image: np.ndarray) -> tuple[np.ndarray, float]:
         hist, s_rg, s_rg2, s_yb, s_yb2 = K.colour_stats8(c)
     else:
         hist, s_rg, s_rg2, s_yb, s_yb2 = K.colour_stats(c, _scale255(c))
-    n = c.shape[0] * c.shape[1]
-    m_rg, m_yb = s_rg / n, s_yb / n
-    v_rg = max(s_rg2 / n - m_rg ** 2, 0.0)
-    v_yb = max(s_yb2 / n - m_yb ** 2, 0.0)
-    return hist.astype(np.float64), math.sqrt(v_rg + v_yb) + 0.3 * math.sqrt(m_rg ** 2 + m_yb ** 2)
+    return hist.astype(np.float64), _cm(s_rg, s_rg2, s_yb, s_yb2, c.shape[0] * c.shape[1])
 
 
 def _hist(image_or_hist: np.ndarray) -> np.ndarray:
@@ -179,10 +182,10 @@ def edge_stats(image: np.ndarray, threshold: float = 0.02) -> tuple[int, float]:
 # ---------------------------------------------------------------- together
 
 
-def image_metrics(image: np.ndarray, edges: bool = True) -> dict[str, float]:
+def image_metrics(image: np.ndarray, edges: bool = True, _stats_of=None) -> dict[str, float]:
     """The per-image metrics: entropy, sd, fuzziness, colorfulness, mean,
     and (with ``edges``) edge_count and edge_density."""
-    h, cm = _stats(image)
+    h, cm = _stats_of if _stats_of is not None else _stats(image)
     out = {"entropy": entropy(h), "sd": sd(h), "mean": mean_grey(h), "fuzziness": fuzziness(h),
            "colorfulness": cm}
     if edges:
@@ -194,12 +197,20 @@ def metrics(original: np.ndarray, enhanced: np.ndarray | None = None, edges: boo
     """All metrics for one image, or for an original and its enhanced
     version: ``{"original": {...}, "enhanced": {...}, "mse", "psnr", "ambe",
     "cef"}``."""
-    out: dict = {"original": image_metrics(original, edges)}
     if enhanced is None:
-        return out
+        return {"original": image_metrics(original, edges)}
     _same_shape(original, enhanced)
-    out["enhanced"] = image_metrics(enhanced, edges)
-    e = mse(original, enhanced)
+    a, b = _colour(original), _colour(enhanced)
+    if a.dtype == np.uint8 and b.dtype == np.uint8 and a.ndim == 3 and a.shape[2] == 3:
+        ha, sa, hb, sb, ssd = K.pair_stats8(a, b)  # one pass over both images
+        n = a.shape[0] * a.shape[1]
+        sa_, sb_ = sa.astype(np.float64), sb.astype(np.float64)
+        stats_a = (ha.astype(np.float64), _cm(sa_[0], sa_[1], sa_[2] / 2, sa_[3] / 4, n))
+        stats_b = (hb.astype(np.float64), _cm(sb_[0], sb_[1], sb_[2] / 2, sb_[3] / 4, n))
+        e = float(ssd) / a.size
+    else:
+        stats_a, stats_b, e = _stats(original), _stats(enhanced), mse(original, enhanced)
+    out: dict = {"original": image_metrics(original, edges, stats_a), "enhanced": image_metrics(enhanced, edges, stats_b)}
     out["mse"] = e
     out["psnr"] = math.inf if e == 0.0 else 10.0 * math.log10(255.0 ** 2 / e)
     out["ambe"] = abs(out["original"]["mean"] - out["enhanced"]["mean"])
