@@ -202,3 +202,25 @@ def test_copr_targets_and_flat_z(shared):
     g = parse_gcp(shared("copr", "gcp_list.txt"))
     assert len(g.targets) == 10 and sum(len(t.observations) for t in g.targets.values()) == 27
     assert g.flat_z
+
+
+def test_similarity_from_coplanar_targets():
+    """Regression: copr's targets all have Z = 0; pycolmap's estimate_sim3d
+    gives no transform for coplanar points, so georeferencing failed."""
+    from tiepoint.geo.georeference import robust_similarity, umeyama
+
+    rng = np.random.default_rng(0)
+    src = rng.normal(size=(6, 3))
+    th = 0.7
+    r = np.array([[math.cos(th), -math.sin(th), 0.2], [math.sin(th), math.cos(th), 0.1], [0, 0, 1.0]])
+    r = np.linalg.qr(r)[0]
+    dst = np.c_[rng.uniform(0, 50, (6, 2)) + [235000, 3811000], np.zeros(6)]  # flat, in UTM
+    src = (dst - dst.mean(0)) @ r / 3.0  # the model frame: rotated and scaled
+    assert pycolmap.estimate_sim3d(src, dst) is None
+    m = umeyama(src, dst)
+    assert np.abs(src @ m[:, :3].T + m[:, 3] - dst).max() < 1e-6
+    bad = dst.copy()
+    bad[2, 0] += 20.0
+    m, inliers = robust_similarity(src, bad, 0.5)
+    assert inliers.tolist() == [True, True, False, True, True, True]
+    assert umeyama(src[:3] * [1, 0, 0], dst[:3]) is None  # collinear: no answer

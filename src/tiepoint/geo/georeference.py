@@ -4,7 +4,8 @@ withheld check points (first paper, Table 4; OpenDroneMap issue 1302).
 Each target is triangulated from its image observations in the registered
 images (linear triangulation on undistorted rays, then Gauss-Newton on the
 reprojection error); a similarity transform is fitted on the control points
-(robust, at least three) and applied; the check points give
+(Umeyama's closed form inside a seeded three-point RANSAC, at least three
+points) and applied; the check points give
 ``E_XY = sqrt((x_m - x_c)^2 + (y_m - y_c)^2)`` and ``E_Z = |z_m - z_c|``
 and their RMSE (algorithms.md, section 7).  Control residuals are reported
 apart: they are fit residuals, not accuracy.
@@ -132,6 +133,52 @@ def _apply(m: np.ndarray, xyz: np.ndarray) -> np.ndarray:
     return xyz @ m[:, :3].T + m[:, 3]
 
 
+def umeyama(src: np.ndarray, dst: np.ndarray) -> np.ndarray | None:
+    """Least-squares similarity ``dst ~ s R src + t`` (Umeyama 1991) as a
+    3x4 matrix; coplanar points are fine (copr's targets all have Z = 0,
+    which pycolmap's ``estimate_sim3d`` rejects), collinear ones are not."""
+    if len(src) < 3:
+        return None
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    a, b = src - mu_s, dst - mu_d
+    var = (a ** 2).sum() / len(src)
+    cov = b.T @ a / len(src)
+    u, d, vt = np.linalg.svd(cov)
+    if var <= 0 or d[1] <= 1e-12 * max(d[0], 1e-300):  # rank below 2: collinear or coincident
+        return None
+    e = np.diag([1.0, 1.0, np.sign(np.linalg.det(u) * np.linalg.det(vt)) or 1.0])
+    r = u @ e @ vt
+    scale = float(np.trace(np.diag(d) @ e) / var)
+    return np.c_[scale * r, mu_d - scale * r @ mu_s]
+
+
+def robust_similarity(src: np.ndarray, dst: np.ndarray, threshold: float, seed: int = 0,
+                      trials: int = 2000) -> tuple[np.ndarray | None, np.ndarray]:
+    """RANSAC over three-point samples (seeded), then :func:`umeyama` on the
+    largest inlier set; ``(matrix, inlier mask)``.  With three points there
+    is nothing to vote: all are used."""
+    n = len(src)
+    if n <= 3:
+        return umeyama(src, dst), np.ones(n, bool)
+    rng = np.random.default_rng(seed)
+    best = np.zeros(n, bool)
+    best_err = np.inf
+    samples = [tuple(rng.choice(n, 3, replace=False)) for _ in range(trials)] if n > 12 else \
+        [(i, j, k) for i in range(n) for j in range(i + 1, n) for k in range(j + 1, n)]
+    for idx in samples:
+        m = umeyama(src[list(idx)], dst[list(idx)])
+        if m is None:
+            continue
+        err = np.linalg.norm(_apply(m, src) - dst, axis=1)
+        inl = err <= threshold
+        score = (inl.sum(), -err[inl].sum())
+        if score > (best.sum(), -best_err):
+            best, best_err = inl, err[inl].sum()
+    if best.sum() < 3:
+        return None, best
+    return umeyama(src[best], dst[best]), best
+
+
 def georeference(rec: pycolmap.Reconstruction, gcp: GcpFile, control: list[str], check: list[str],
                  max_error: float | None = None, seed: int = 0) -> dict[str, Any]:
     """Fit the model to the control points and measure the check points.
@@ -150,22 +197,11 @@ def georeference(rec: pycolmap.Reconstruction, gcp: GcpFile, control: list[str],
     dst = np.array([gcp.targets[n].xyz for n in ctrl])
     spread = float(np.sqrt(((dst - dst.mean(0)) ** 2).sum(1).mean()))
     thr = max_error if max_error else max(0.02 * spread, 0.05)
-    inliers = np.ones(len(ctrl), bool)
-    sim = None
-    if len(ctrl) >= 4:
-        ro = pycolmap.RANSACOptions()
-        ro.max_error = thr
-        ro.random_seed = seed
-        found = pycolmap.estimate_sim3d_robust(src, dst, ro)
-        if isinstance(found, dict) and found.get("tgt_from_src") is not None:
-            inliers = np.asarray(found["inlier_mask"], bool)
-            sim = found["tgt_from_src"]
-    if inliers.sum() >= 3:
-        refit = pycolmap.estimate_sim3d(src[inliers], dst[inliers])
-        sim = refit if refit is not None else sim
-    if sim is None:
-        raise GeoError("the similarity transform could not be estimated from the control points")
-    m = np.asarray(sim.matrix(), float)
+    m, inliers = robust_similarity(src, dst, thr, seed)
+    if m is None:
+        raise GeoError(f"no similarity fits three or more of the control points ({', '.join(ctrl)}) within "
+                       f"{thr:.3g}; are they collinear, or is the threshold (--geo-max-error) too tight?")
+    scale = float(np.cbrt(np.linalg.det(m[:, :3])))
 
     def point(n: str) -> dict[str, Any]:
         t = tri[n]
@@ -188,7 +224,7 @@ def georeference(rec: pycolmap.Reconstruction, gcp: GcpFile, control: list[str],
         "control_rmse_xy": rmse(used, "e_xy"), "control_rmse_z": rmse(used, "e_z"),
         "check": checks, "control": controls,
         "rejected_control": [c["name"] for c in controls if not c["inlier"]],
-        "untriangulated": untriangulated, "max_error": thr, "scale": float(sim.scale),
+        "untriangulated": untriangulated, "max_error": thr, "scale": scale,
         "z_meaningful": not gcp.flat_z,
         "transform": m.tolist(),
     }
