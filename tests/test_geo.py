@@ -221,6 +221,19 @@ def test_similarity_from_coplanar_targets():
     assert np.abs(src @ m[:, :3].T + m[:, 3] - dst).max() < 1e-6
     bad = dst.copy()
     bad[2, 0] += 20.0
-    m, inliers = robust_similarity(src, bad, 0.5)
+    m, inliers, _ = robust_similarity(src, bad, 0.5)
     assert inliers.tolist() == [True, True, False, True, True, True]
     assert umeyama(src[:3] * [1, 0, 0], dst[:3]) is None  # collinear: no answer
+
+
+def test_threshold_from_the_data_rejects_a_gross_error():
+    from tiepoint.geo.georeference import robust_similarity
+
+    rng = np.random.default_rng(3)
+    dst = np.c_[rng.uniform(0, 60, (7, 2)), rng.uniform(0, 3, 7)]
+    src = dst / 2.0 + rng.normal(0, 0.2, dst.shape)  # a model that bends by decimetres
+    bad = dst.copy()
+    bad[4] += [12.0, -9.0, 0.0]
+    m, inliers, thr = robust_similarity(src, bad, None, floor=0.05)
+    assert inliers.tolist() == [True, True, True, True, False, True, True]
+    assert 0.05 < thr < 5.0

@@ -362,7 +362,7 @@ def _add_geo_options(p: argparse.ArgumentParser, required: bool = False) -> None
                     help="half the targets as check points: at the block's corners (default, as the first "
                          "paper) or spread evenly")
     g.add_argument("--geo-max-error", type=float, help="robust fit threshold in the file's units "
-                   "(default 2 %% of the control points' spread)")
+                   "(default: from the data, by least median of squares, at least 2 %% of the control points' spread)")
 
 
 def cmd_georeference(args: argparse.Namespace) -> int:

@@ -198,7 +198,7 @@ class Experiment:
         key = fingerprint(["geo", map_key, Path(self.opts.gcp).read_bytes().hex(), self.split,
                            self.opts.geo_max_error, products])
         rec = v.done(f"geo-{seed}", key)
-        if rec is not None:
+        if rec is not None and "error" not in rec["accuracy"]:
             return rec["accuracy"]
         t0 = time.perf_counter()
         if not models:
@@ -220,7 +220,8 @@ class Experiment:
                     acc["raster_error"] = str(e)
                 self.log(f"  {spec.name}: check points RMSE XY {acc['rmse_xy']:.3f}, Z {acc['rmse_z']:.3f}; "
                          f"DSM {acc.get('dsm_resolution_cm', float('nan')):.1f} cm/px")
-        v.record(f"geo-{seed}", key, accuracy=acc)
+        if "error" not in acc:  # a failure is tried again on the next run
+            v.record(f"geo-{seed}", key, accuracy=acc)
         self._geo_seconds += time.perf_counter() - t0
         return acc
 

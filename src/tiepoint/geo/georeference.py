@@ -152,39 +152,50 @@ def umeyama(src: np.ndarray, dst: np.ndarray) -> np.ndarray | None:
     return np.c_[scale * r, mu_d - scale * r @ mu_s]
 
 
-def robust_similarity(src: np.ndarray, dst: np.ndarray, threshold: float, seed: int = 0,
-                      trials: int = 2000) -> tuple[np.ndarray | None, np.ndarray]:
-    """RANSAC over three-point samples (seeded), then :func:`umeyama` on the
-    largest inlier set; ``(matrix, inlier mask)``.  With three points there
-    is nothing to vote: all are used."""
+def robust_similarity(src: np.ndarray, dst: np.ndarray, threshold: float | None = None, floor: float = 0.05,
+                      seed: int = 0, trials: int = 2000) -> tuple[np.ndarray | None, np.ndarray, float]:
+    """A similarity that a wrong point cannot pull: ``(matrix, inlier
+    mask, threshold)``.
+
+    Three-point samples (all of them up to 12 points, else ``trials`` seeded
+    ones) are fitted with :func:`umeyama`.  With a ``threshold``, the sample
+    with the most points within it wins (RANSAC); without one, the sample
+    whose median residual is least (least median of squares) sets the
+    threshold to 2.5 robust standard deviations (1.4826 x that median), at
+    least ``floor``.  The inliers are then fitted again.  Three points or
+    fewer are all used."""
     n = len(src)
     if n <= 3:
-        return umeyama(src, dst), np.ones(n, bool)
+        return umeyama(src, dst), np.ones(n, bool), threshold or floor
     rng = np.random.default_rng(seed)
-    best = np.zeros(n, bool)
-    best_err = np.inf
     samples = [tuple(rng.choice(n, 3, replace=False)) for _ in range(trials)] if n > 12 else \
         [(i, j, k) for i in range(n) for j in range(i + 1, n) for k in range(j + 1, n)]
+    fits = []
     for idx in samples:
         m = umeyama(src[list(idx)], dst[list(idx)])
-        if m is None:
-            continue
-        err = np.linalg.norm(_apply(m, src) - dst, axis=1)
-        inl = err <= threshold
-        score = (inl.sum(), -err[inl].sum())
-        if score > (best.sum(), -best_err):
-            best, best_err = inl, err[inl].sum()
+        if m is not None:
+            fits.append(np.linalg.norm(_apply(m, src) - dst, axis=1))
+    if not fits:
+        return None, np.zeros(n, bool), threshold or floor
+    if threshold is None:
+        err = min(fits, key=lambda e: float(np.median(e)))
+        threshold = max(floor, 2.5 * 1.4826 * float(np.median(err)))
+        best = err <= threshold
+    else:
+        best = max((e <= threshold for e in fits), key=lambda inl: int(inl.sum()))
     if best.sum() < 3:
-        return None, best
-    return umeyama(src[best], dst[best]), best
+        return None, best, threshold
+    return umeyama(src[best], dst[best]), best, threshold
 
 
 def georeference(rec: pycolmap.Reconstruction, gcp: GcpFile, control: list[str], check: list[str],
                  max_error: float | None = None, seed: int = 0) -> dict[str, Any]:
     """Fit the model to the control points and measure the check points.
 
-    ``max_error`` is the robust fit's inlier threshold in the file's units
-    (default: 2 % of the control points' spread, at least 0.05).  Returns
+    ``max_error`` is the robust fit's inlier threshold in the file's units;
+    by default it comes from the data (least median of squares, at least 2 %
+    of the control points' spread): a sparse model bends more than a
+    similarity can follow, while a wrong coordinate is off by metres.  Returns
     the accuracy record and the 3x4 ``tgt_from_src`` matrix under
     ``"transform"``."""
     tri = {n: triangulate(rec, gcp.targets[n]) for n in sorted(set(control) | set(check))}
@@ -196,8 +207,7 @@ def georeference(rec: pycolmap.Reconstruction, gcp: GcpFile, control: list[str],
     src = np.array([tri[n].xyz for n in ctrl])
     dst = np.array([gcp.targets[n].xyz for n in ctrl])
     spread = float(np.sqrt(((dst - dst.mean(0)) ** 2).sum(1).mean()))
-    thr = max_error if max_error else max(0.02 * spread, 0.05)
-    m, inliers = robust_similarity(src, dst, thr, seed)
+    m, inliers, thr = robust_similarity(src, dst, max_error, max(0.02 * spread, 0.05), seed)
     if m is None:
         raise GeoError(f"no similarity fits three or more of the control points ({', '.join(ctrl)}) within "
                        f"{thr:.3g}; are they collinear, or is the threshold (--geo-max-error) too tight?")
