@@ -44,6 +44,7 @@ from ..sfm.workspace import Variant, Workspace, fingerprint, write_json
 from .results import tables_markdown
 
 DEFAULT_SWEEP = (0.004, 0.002, 0.001)
+GEO_VERSION = 2  # bump when the georeferencing results would change, so resumed runs redo them
 MEASURES = ("images", "keypoints", "matches", "models", "registered", "points3D", "observations",
             "track_length", "reprojection_error")
 
@@ -195,7 +196,7 @@ class Experiment:
         from ..geo.georeference import GeoError, georeference, transformed
         from ..geo.raster import dsm_and_ortho
 
-        key = fingerprint(["geo", map_key, Path(self.opts.gcp).read_bytes().hex(), self.split,
+        key = fingerprint(["geo", GEO_VERSION, map_key, Path(self.opts.gcp).read_bytes().hex(), self.split,
                            self.opts.geo_max_error, products])
         rec = v.done(f"geo-{seed}", key)
         if rec is not None and "error" not in rec["accuracy"]:
