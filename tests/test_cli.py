@@ -1,8 +1,6 @@
 import json
-import math
 import shutil
 
-import numpy as np
 import pytest
 from PIL import Image
 

@@ -3,15 +3,13 @@ truth) and, where ../shared/data is present, on a real lom scene.  These run
 real COLMAP: about a minute in all on two cores."""
 
 import json
-import math
 
 import numpy as np
 import pycolmap
 import pytest
 
 from tiepoint.experiment.compare import Experiment, ExperimentError, ExperimentOptions
-from tiepoint.experiment.synthetic import SurveySpec, make_survey
-from tiepoint.sfm.reconstruct import SfmOptions, choose_matcher
+from tiepoint.sfm.reconstruct import choose_matcher
 
 pytestmark = pytest.mark.slow
 pycolmap.logging.minloglevel = 2
