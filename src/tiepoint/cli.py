@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from . import __version__
+from .sfm.workspace import strict_json
 
 EXAMPLES = {
     "enhance": """examples:
@@ -130,19 +131,6 @@ _IMAGE_KEYS = ("entropy", "sd", "mean", "fuzziness", "colorfulness", "edge_count
 _PAIR_KEYS = ("mse", "psnr", "ambe", "cef")
 
 
-def _jsonable(v: Any) -> Any:
-    if isinstance(v, dict):
-        return {k: _jsonable(x) for k, x in v.items()}
-    if isinstance(v, list):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, float):
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        if math.isnan(v):
-            return None
-    return v
-
-
 def _rows(name: str, m: dict[str, Any]) -> dict[str, Any]:
     row: dict[str, Any] = {"image": name}
     for side in ("original", "enhanced"):
@@ -190,9 +178,9 @@ def cmd_metrics(args: argparse.Namespace) -> int:
         results.append((str(pa.relative_to(a)) if a.is_dir() else pa.name, m))
     if args.json:
         if len(results) == 1 and not a.is_dir():
-            print(json.dumps(_jsonable(results[0][1]), indent=2))
+            print(json.dumps(strict_json(results[0][1]), indent=2))
         else:
-            print(json.dumps(_jsonable([{"image": n, **m} for n, m in results]), indent=2))
+            print(json.dumps(strict_json([{"image": n, **m} for n, m in results]), indent=2))
     elif args.csv or len(results) > 1:
         rows = [_rows(n, m) for n, m in results]
         keys = list(dict.fromkeys(k for r in rows for k in r))

@@ -182,10 +182,15 @@ def edge_stats(image: np.ndarray, threshold: float = 0.02) -> tuple[int, float]:
 # ---------------------------------------------------------------- together
 
 
-def image_metrics(image: np.ndarray, edges: bool = True, _stats_of=None) -> dict[str, float]:
+def image_metrics(image: np.ndarray, edges: bool = True) -> dict[str, float]:
     """The per-image metrics: entropy, sd, fuzziness, colorfulness, mean,
     and (with ``edges``) edge_count and edge_density."""
-    h, cm = _stats_of if _stats_of is not None else _stats(image)
+    return _image_metrics(image, _stats(image), edges)
+
+
+def _image_metrics(image: np.ndarray, stats: tuple[np.ndarray, float], edges: bool) -> dict[str, float]:
+    """:func:`image_metrics` from an already computed (histogram, CM)."""
+    h, cm = stats
     out = {"entropy": entropy(h), "sd": sd(h), "mean": mean_grey(h), "fuzziness": fuzziness(h),
            "colorfulness": cm}
     if edges:
@@ -210,7 +215,8 @@ def metrics(original: np.ndarray, enhanced: np.ndarray | None = None, edges: boo
         e = float(ssd) / a.size
     else:
         stats_a, stats_b, e = _stats(original), _stats(enhanced), mse(original, enhanced)
-    out: dict = {"original": image_metrics(original, edges, stats_a), "enhanced": image_metrics(enhanced, edges, stats_b)}
+    out: dict = {"original": _image_metrics(original, stats_a, edges),
+                 "enhanced": _image_metrics(enhanced, stats_b, edges)}
     out["mse"] = e
     out["psnr"] = math.inf if e == 0.0 else 10.0 * math.log10(255.0 ** 2 / e)
     out["ambe"] = abs(out["original"]["mean"] - out["enhanced"]["mean"])

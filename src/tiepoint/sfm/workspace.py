@@ -32,10 +32,11 @@ def fingerprint(obj: Any) -> str:
 def write_json(path: Path, obj: Any) -> None:
     """Strict JSON (readable by browsers): infinity as the string "inf",
     NaN as null; written atomically."""
-    write_atomic(path, (json.dumps(_strict(obj), indent=2, allow_nan=False, default=_json_default) + "\n").encode())
+    write_atomic(path, (json.dumps(strict_json(obj), indent=2, allow_nan=False, default=_json_default) + "\n").encode())
 
 
-def _strict(o: Any) -> Any:
+def strict_json(o: Any) -> Any:
+    """``o`` with infinities as "inf"/"-inf" and NaN as None, for strict JSON."""
     if isinstance(o, float):
         if math.isnan(o):
             return None
@@ -43,9 +44,9 @@ def _strict(o: Any) -> Any:
             return "inf" if o > 0 else "-inf"
         return o
     if isinstance(o, dict):
-        return {k: _strict(v) for k, v in o.items()}
+        return {k: strict_json(v) for k, v in o.items()}
     if isinstance(o, (list, tuple)):
-        return [_strict(v) for v in o]
+        return [strict_json(v) for v in o]
     return o
 
 
