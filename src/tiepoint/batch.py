@@ -29,7 +29,7 @@ from typing import Any, Callable, Iterable
 import numpy as np
 
 from . import __version__
-from .io.images import (DEFAULT_MAX_PIXELS, ImageError, encode_like, list_images, metadata_blocks, read_image,
+from .io.images import (DEFAULT_MAX_PIXELS, ImageError, encode_like, list_images, metadata_blocks, output_name, read_image,
                         write_atomic)
 
 STATE_DIR = ".tiepoint"
@@ -57,14 +57,22 @@ def plan(src: Path, dst: Path) -> list[tuple[Path, Path]]:
     if not src.exists():
         raise FileNotFoundError(f"{src}: no such file or folder")
     if src.is_file():
-        out = dst / src.name if dst.is_dir() else dst
+        out = dst / output_name(Path(src.name)) if dst.is_dir() else dst
         if out.resolve() == src.resolve():
             raise ValueError(f"{out}: refusing to overwrite the original")
         return [(src, out)]
     s, d = src.resolve(), dst.resolve()
     if d == s or s in d.parents:
         raise ValueError(f"{dst}: refusing to write inside the input folder {src}")
-    return [(p, dst / p.relative_to(src)) for p in list_images(src)]
+    pairs = [(p, dst / output_name(p.relative_to(src))) for p in list_images(src)]
+    seen: dict[Path, Path] = {}
+    for p, out in pairs:
+        key = Path(str(out).lower())
+        if key in seen:
+            raise ValueError(f"{p} and {seen[key]} would both be written as {out} (a RAW's output is its "
+                             "name with .tif)")
+        seen[key] = p
+    return pairs
 
 
 def map_images(pairs: list[tuple[Path, Path]], func: Callable[[np.ndarray], np.ndarray],
@@ -103,7 +111,7 @@ def _reason(src: Path, e: BaseException) -> str:
 
 def _encode_checked(image, pixels: np.ndarray, quality: int) -> bytes:
     data = encode_like(image, pixels, quality)
-    if metadata_blocks(data, image.format) != metadata_blocks(image.raw, image.format):
+    if metadata_blocks(data, image.output_format) != metadata_blocks(image.raw, image.format):
         raise ValueError("metadata of the output differs from the original's (refusing to write it)")
     return data
 
@@ -142,6 +150,28 @@ def colmap_camera(path: str | Path) -> dict[str, Any]:
             "size": (bm.width, bm.height)}
 
 
+def _raw_camera(image, seen: dict[str, Any]) -> dict[str, Any]:
+    """What COLMAP should infer from the TIFF developed from a camera RAW
+    (COLMAP cannot read the RAW itself): the RAW's make and model in the
+    camera key, its focal length as a prior when its EXIF has one, and the
+    developed size; the GPS is what the output carries, already checked
+    byte for byte against the RAW's by the metadata check."""
+    from PIL import Image
+
+    exif = Image.Exif()
+    exif.load(image.raw)
+    sub = exif.get_ifd(0x8769)
+    want = dict(seen)
+    h, w = image.pixels.shape[:2]
+    want["size"] = (w, h)
+    make, model = str(exif.get(271, "")).strip(), str(exif.get(272, "")).strip()
+    if make or model:
+        want["camera"] = seen["camera"] if seen["camera"].startswith(f"{make}-{model}") else f"{make}-{model}-..."
+    if (0x920A in sub or 0xA405 in sub) and seen["focal_length"] is None:
+        want["focal_length"] = "a prior from the RAW's EXIF focal length"
+    return want
+
+
 def process_file(task: Task, pipeline: str, quality: int, max_pixels: int) -> Outcome:
     """Enhance one file: read, run the pipeline, encode like the original,
     check, write atomically.  Runs in a worker (process or Dask)."""
@@ -157,7 +187,8 @@ def process_file(task: Task, pipeline: str, quality: int, max_pixels: int) -> Ou
         data = _encode_checked(image, run(image.pixels, resolve(pipeline)), quality)
         write_atomic(task.dst, data)
         if task.verify_colmap:
-            a, b = colmap_camera(src), colmap_camera(task.dst)
+            b = colmap_camera(task.dst)
+            a = _raw_camera(image, b) if image.format == "RAW" else colmap_camera(src)
             if a != b:
                 os.unlink(task.dst)
                 raise ValueError(f"COLMAP infers {b} from the output but {a} from the original")

@@ -49,6 +49,12 @@ EXAMPLES = {
   tiepoint compare copr/images ws-copr --methods proposed --max-image-size 1600 --threshold 0.002 --repeats 3
   tiepoint compare dark/ ws --pipeline mine="sigmoid, clahe clip=3, bilateral on=luma"
   tiepoint compare copr/images ws-copr --methods proposed --gcp copr/gcp_list.txt --check-auto corners
+  tiepoint compare lom/bike/low ws-bike --methods amce --dense     # dense clouds and Poisson meshes too
+""",
+    "dense": """examples:
+  tiepoint dense ws-sofa                          # every variant of an experiment that has its sparse models
+  tiepoint dense ws-sofa --dense-max-image-size 500 --poisson-depth 10 --poisson-trim 7
+  tiepoint dense sparse/0 --images photos/ --out dense/ --jobs 2   # any COLMAP model
 """,
     "georeference": """examples:
   tiepoint georeference ws/variants/original/sparse/0/0 gcp_list.txt --images photos/ --out geo/
@@ -307,6 +313,7 @@ def _experiment_options(args: argparse.Namespace):
     methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else []
     check = [c.strip() for c in args.check.split(",") if c.strip()] if args.check else None
     return ExperimentOptions(methods=methods, pipelines=pipelines, thresholds=thresholds,
+                             dense=_dense_options(args) if args.dense else None,
                              gcp=Path(args.gcp) if args.gcp else None, check=check,
                              check_auto=args.check_auto or "corners", geo_max_error=args.geo_max_error,
                              reference_images=Path(args.reference_images) if args.reference_images else None,
@@ -338,6 +345,44 @@ def _add_sfm_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--seed", type=int, default=0, help="random seed of every COLMAP stage (default %(default)s)")
     g.add_argument("--quality", type=int, default=95, help="JPEG quality of enhanced images (default %(default)s)")
     g.add_argument("--verbose", action="store_true", help="show COLMAP's own log")
+
+
+def _dense_options(args: argparse.Namespace, jobs: int = 1):
+    from .sfm.dense import DenseOptions
+    from .stereo import StereoOptions
+
+    st = StereoOptions(window_radius=args.window_radius, filter_min_ncc=args.min_ncc,
+                       filter_min_num_consistent=args.min_consistent)
+    return DenseOptions(max_image_size=args.dense_max_image_size, num_sources=args.sources, backend=args.backend,
+                        jobs=jobs, stereo=st, fusion_min_num_pixels=args.fusion_min_pixels, mesh=not args.no_mesh,
+                        poisson_depth=args.poisson_depth, poisson_trim=args.poisson_trim)
+
+
+def _add_dense_options(p: argparse.ArgumentParser) -> None:
+    from .sfm.dense import BACKENDS, DenseOptions
+    from .stereo import StereoOptions
+
+    d, st = DenseOptions(), StereoOptions()
+    g = p.add_argument_group("dense cloud and mesh")
+    g.add_argument("--dense-max-image-size", type=int, default=d.max_image_size,
+                   help="longest side of the undistorted images and depth maps (default %(default)s)")
+    g.add_argument("--sources", type=int, default=d.num_sources,
+                   help="source images per depth map, chosen by shared sparse points (default %(default)s)")
+    g.add_argument("--window-radius", type=int, default=st.window_radius, help="NCC window radius (default %(default)s)")
+    g.add_argument("--min-ncc", type=float, default=st.filter_min_ncc,
+                   help="reject depths matched with a lower NCC (default %(default)s)")
+    g.add_argument("--min-consistent", type=int, default=st.filter_min_num_consistent,
+                   help="other depth maps that must agree with a depth (default %(default)s)")
+    g.add_argument("--fusion-min-pixels", type=int, default=d.fusion_min_num_pixels,
+                   help="depth map pixels a fused point needs (COLMAP's min_num_pixels; default %(default)s)")
+    g.add_argument("--backend", choices=BACKENDS, default=d.backend,
+                   help="depth maps on the CPU (Tiepoint's plane sweep) or with COLMAP's CUDA PatchMatch; "
+                        "auto uses CUDA when pycolmap has it (default %(default)s)")
+    g.add_argument("--no-mesh", action="store_true", help="skip the Poisson mesh")
+    g.add_argument("--poisson-depth", type=int, default=d.poisson_depth,
+                   help="Poisson octree depth (default %(default)s)")
+    g.add_argument("--poisson-trim", type=float, default=d.poisson_trim,
+                   help="Poisson trim: drop surface where the point density is low (default %(default)s)")
 
 
 def _add_geo_options(p: argparse.ArgumentParser, required: bool = False) -> None:
@@ -408,6 +453,48 @@ def cmd_compare(args: argparse.Namespace) -> int:
         from .report.html import build_report
 
         print(f"report: {build_report(args.workspace)}", file=sys.stderr)
+    return 0
+
+
+def cmd_dense(args: argparse.Namespace) -> int:
+    import json as _json
+
+    from .experiment.compare import Experiment, ExperimentError, ExperimentOptions
+    from .sfm.dense import DenseError, dense_reconstruct
+
+    _quiet_colmap(args.verbose)
+    target = Path(args.workspace)
+    try:
+        dopts = _dense_options(args, jobs=args.jobs or 1)
+        if (target / "experiment.json").is_file():
+            exp = _json.loads((target / "experiment.json").read_text())
+            opts = ExperimentOptions.fromdict(exp["options"])
+            opts.dense = dopts
+            if args.jobs:
+                opts.jobs = 1  # the images of one variant in parallel instead
+            Experiment(exp["images"], target, opts).run(command=exp.get("command", "") + " ; " +
+                                                         " ".join(["tiepoint"] + sys.argv[1:]))
+            print(Path(target, "tables.md").read_text())
+            if not args.no_report:
+                from .report.html import build_report
+
+                print(f"report: {build_report(target)}", file=sys.stderr)
+            return 0
+        if not args.images:
+            print(f"tiepoint: {target}: not an experiment workspace (no experiment.json); for a COLMAP model "
+                  "give --images", file=sys.stderr)
+            return 2
+        res = dense_reconstruct(target, Path(args.images), Path(args.colour_images or args.images), Path(args.out),
+                                dopts, log=lambda m: print(m, file=sys.stderr))
+    except (ExperimentError, DenseError, ValueError, OSError) as e:
+        print(f"tiepoint: {e}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(_json.dumps(strict_json(res), indent=2))
+    else:
+        print(f"{res['dense_points']} dense points from {res['dense_images']} images; mesh {res['mesh_vertices']} "
+              f"vertices, {res['mesh_faces']} faces; {res['dense_seconds']:.1f} s\ncloud: {res['paths']['cloud']}"
+              + (f"\nmesh: {res['paths']['mesh']}" if "mesh" in res["paths"] else ""))
     return 0
 
 
@@ -545,8 +632,27 @@ def build_parser() -> argparse.ArgumentParser:
                    help="point colours of enhanced variants (default: from the original images)")
     _add_geo_options(c)
     c.add_argument("--no-report", action="store_true", help="skip report.html")
+    c.add_argument("--dense", action="store_true", help="a dense cloud and Poisson mesh of every variant")
     _add_sfm_options(c)
+    _add_dense_options(c)
     c.set_defaults(func=cmd_compare)
+
+    dn = sub.add_parser("dense", help="dense clouds and Poisson meshes of an experiment's models (CPU)",
+                        epilog=EXAMPLES["dense"], formatter_class=fmt,
+                        description="Undistort, compute a depth and normal map per image on the CPU (plane sweep "
+                        "with NCC, coarse to fine, checked against the neighbours' maps), fuse them with COLMAP's "
+                        "stereo fusion and mesh the cloud (Poisson). WORKSPACE is an experiment workspace (every "
+                        "variant, results.json updated, sparse stages reused) or a COLMAP model with --images.")
+    dn.add_argument("workspace", help="experiment workspace, or a COLMAP model folder")
+    dn.add_argument("--images", help="for a COLMAP model: the images it was made from")
+    dn.add_argument("--colour-images", help="for a COLMAP model: take colours from these instead (same names)")
+    dn.add_argument("--out", default="dense", help="for a COLMAP model: output folder (default %(default)s)")
+    dn.add_argument("--jobs", type=int, default=0, help="images at once in separate processes (default 1)")
+    dn.add_argument("--json", action="store_true", help="for a COLMAP model: print the result as JSON")
+    dn.add_argument("--no-report", action="store_true", help="skip report.html")
+    dn.add_argument("--verbose", action="store_true", help="show COLMAP's own log")
+    _add_dense_options(dn)
+    dn.set_defaults(func=cmd_dense)
 
     gr = sub.add_parser("georeference", help="georeference one COLMAP model with control points, measure check points",
                         epilog=EXAMPLES["georeference"], formatter_class=fmt,

@@ -36,14 +36,16 @@ import numpy as np
 import pycolmap
 
 from .. import __version__
-from ..io.images import ImageError, list_images, read_image, write_atomic, write_like
+from ..io.images import RAW_SUFFIXES, ImageError, list_images, read_image, write_atomic, write_like
 from ..methods import METHODS, resolve, run
 from ..metrics import metrics
 from ..sfm import reconstruct as R
+from ..sfm.dense import DenseError, DenseOptions, dense_reconstruct, load_points
 from ..sfm.workspace import Variant, Workspace, fingerprint, write_json
 from .results import tables_markdown
 
 DEFAULT_SWEEP = (0.004, 0.002, 0.001)
+DENSE_VERSION = 1  # bump when the dense results would change
 GEO_VERSION = 2  # bump when the georeferencing results would change, so resumed runs redo them
 MEASURES = ("images", "keypoints", "matches", "models", "registered", "points3D", "observations",
             "track_length", "reprojection_error")
@@ -69,6 +71,19 @@ class ExperimentOptions:
     check_auto: str = "corners"  # or "spread"
     geo_max_error: float | None = None  # robust fit threshold in the file's units
     sfm: R.SfmOptions = field(default_factory=R.SfmOptions)
+    dense: DenseOptions | None = None  # a dense cloud and mesh of each variant's first model
+
+    @classmethod
+    def fromdict(cls, d: dict[str, Any]) -> "ExperimentOptions":
+        """The inverse of :meth:`todict` (an ``experiment.json``'s options)."""
+        d = dict(d)
+        d["sfm"] = R.SfmOptions(**d["sfm"])
+        if d.get("dense"):
+            d["dense"] = DenseOptions(**d["dense"])
+        for k in ("reference_images", "reference_model", "gcp"):
+            if d.get(k):
+                d[k] = Path(d[k])
+        return cls(**d)
 
     def __post_init__(self) -> None:
         if self.repeats < 1:
@@ -89,6 +104,7 @@ class ExperimentOptions:
     def todict(self) -> dict[str, Any]:
         d = asdict(self)
         d["sfm"] = self.sfm.todict()
+        d["dense"] = self.dense.todict() if self.dense else None
         return d
 
 
@@ -133,6 +149,14 @@ class Experiment:
         if not self.images.is_dir():
             raise ExperimentError(f"{self.images}: not a folder of images")
         self.names = [str(p.relative_to(self.images)) for p in list_images(self.images)]
+        for folder in (self.images, opts.reference_images):
+            raw = [p.name for p in list_images(folder)] if folder and Path(folder).is_dir() else []
+            raw = [n for n in raw if Path(n).suffix.lower() in RAW_SUFFIXES]
+            if raw:
+                raise ExperimentError(
+                    f"{folder}: {len(raw)} camera RAW file(s) ({raw[0]} ...), which COLMAP cannot read; "
+                    f"develop them to 16-bit TIFF first (tiepoint enhance {folder} TIFF_DIR --method \"gamma g=1\") "
+                    f"and compare the TIFFs")
         if len(self.names) < 2:
             raise ExperimentError(f"{self.images}: needs at least two images, found {len(self.names)}")
         self.gcp = None
@@ -190,14 +214,16 @@ class Experiment:
         return rec["quality"]
 
     def _georeference(self, v: Variant, models: list, map_key: str, seed: int, spec: VariantSpec,
-                      products: bool) -> dict[str, Any]:
+                      products: bool, dense: dict[str, Any] | None = None) -> dict[str, Any]:
         """Accuracy on the check points for the largest model; with
-        ``products``, the georeferenced model, DSM and orthophoto too."""
+        ``products``, the georeferenced model, DSM and orthophoto too (the
+        DSM from the ``dense`` cloud where there is one)."""
         from ..geo.georeference import GeoError, georeference, transformed
         from ..geo.raster import dsm_and_ortho
 
+        cloud = (dense or {}).get("paths", {}).get("cloud") if products else None
         key = fingerprint(["geo", GEO_VERSION, map_key, Path(self.opts.gcp).read_bytes().hex(), self.split,
-                           self.opts.geo_max_error, products])
+                           self.opts.geo_max_error, products, (dense or {}).get("fingerprint") if cloud else None])
         rec = v.done(f"geo-{seed}", key)
         if rec is not None and "error" not in rec["accuracy"]:
             return rec["accuracy"]
@@ -216,7 +242,12 @@ class Experiment:
                 geo.write(out / "model")
                 colours = spec.source if spec.kind == "reference" else self.images
                 try:
-                    acc.update(dsm_and_ortho(geo, colours, out, self.gcp.crs_wkt))
+                    xyz = None
+                    if cloud:
+                        m = np.asarray(acc["transform"], float)
+                        xyz = load_points(Path(cloud)) @ m[:, :3].T + m[:, 3]
+                    acc.update(dsm_and_ortho(geo, colours, out, self.gcp.crs_wkt, xyz))
+                    acc["dsm_from"] = "dense" if cloud else "sparse"
                 except (ValueError, OSError) as e:
                     acc["raster_error"] = str(e)
                 self.log(f"  {spec.name}: check points RMSE XY {acc['rmse_xy']:.3f}, Z {acc['rmse_z']:.3f}; "
@@ -225,6 +256,31 @@ class Experiment:
             v.record(f"geo-{seed}", key, accuracy=acc)
         self._geo_seconds += time.perf_counter() - t0
         return acc
+
+    def _dense(self, v: Variant, spec: VariantSpec, models: list, map_key: str, seed: int,
+               image_dir: Path) -> dict[str, Any]:
+        """Dense cloud and Poisson mesh of the largest model, recorded as a
+        stage: depth from the variant's own images, colours as its sparse
+        points have them."""
+        dopts = self.opts.dense
+        if not models:
+            return {"error": "no model to densify", "dense_points": 0, "mesh_vertices": 0, "mesh_faces": 0,
+                    "dense_seconds": 0.0}
+        colours = self.images if spec.kind == "enhanced" and self.opts.colours == "original" else image_dir
+        key = fingerprint(["dense", DENSE_VERSION, pycolmap.__version__, map_key, dopts.todict(), str(colours)])
+        rec = v.done(f"dense-{seed}", key)
+        out = v.root / "dense" / str(seed)
+        if rec is not None and Path(rec["result"]["paths"]["cloud"]).exists():
+            return {**rec["result"], "fingerprint": key, "run_seconds": 0.0}
+        try:
+            res = dense_reconstruct(v.sparse(seed) / "0", image_dir, colours, out, dopts,
+                                    log=lambda m: self.log(f"  {spec.name}:{m}"))
+        except DenseError as e:
+            return {"error": str(e), "dense_points": 0, "mesh_vertices": 0, "mesh_faces": 0, "dense_seconds": 0.0}
+        v.record(f"dense-{seed}", key, seconds=res["dense_seconds"], result=res)
+        self.log(f"  {spec.name}: dense {res['dense_points']} points, mesh {res['mesh_vertices']} vertices, "
+                 f"{res['dense_seconds']:.1f} s")
+        return {**res, "fingerprint": key, "run_seconds": res["dense_seconds"]}
 
     def _sfm(self, spec: VariantSpec) -> R.SfmOptions:
         d = self.opts.sfm.todict()
@@ -244,7 +300,9 @@ class Experiment:
             image_dir, seconds["enhance"] = self._enhance(v, spec)
         sfm = self._sfm(spec)
         sd = sfm.todict()
-        ext_key = fingerprint(["extract", pycolmap.__version__, str(image_dir), _listing(image_dir),
+        # the variant's own images by their place in the workspace, so a moved workspace resumes
+        where = "variant:images" if image_dir == v.images else str(image_dir)
+        ext_key = fingerprint(["extract", pycolmap.__version__, where, _listing(image_dir),
                                {k: sd[k] for k in ("camera_model", "single_camera", "camera_params",
                                                    "max_image_size", "max_features", "peak_threshold", "seed")}])
         rec = v.done("extract", ext_key)
@@ -271,6 +329,7 @@ class Experiment:
         if spec.kind in ("enhanced", "original", "reference"):
             quality = self._quality(v, image_dir, names, self.images if spec.kind == "enhanced" else None)
         repeats = []
+        dense: dict[str, Any] | None = None
         for i in range(self.opts.repeats):
             seed = sd["seed"] + i
             map_key = fingerprint(["map", match_key, seed, sd["min_model_size"], self.opts.colours,
@@ -298,9 +357,11 @@ class Experiment:
             stats["map_seconds"] = done.get("seconds", 0.0)
             if self.reference is not None and models:
                 stats["pose"] = R.pose_errors(models[0], self.reference)
+            if i == 0 and self.opts.dense is not None:
+                dense = self._dense(v, spec, models, map_key, seed, image_dir)
             if self.gcp is not None:
                 stats["accuracy"] = self._georeference(v, models, map_key, seed, spec,
-                                                       products=(i == 0))
+                                                       products=(i == 0), dense=dense)
             repeats.append(stats)
         stage = v.stages()
         colmap_s = stage["extract"]["seconds"] + stage["match"]["seconds"] + sum(r["map_seconds"] for r in repeats)
@@ -324,9 +385,17 @@ class Experiment:
         out["run_seconds"] = time.perf_counter() - t0
         out["run_colmap_seconds"] = seconds["extract"] + seconds["match"] + seconds["map"]
         out["geo_run_seconds"] = self._geo_seconds
+        if dense is not None:
+            for k in ("dense_points", "mesh_vertices", "mesh_faces", "dense_seconds"):
+                out[k] = dense[k]
+            out["dense"] = {k: dense[k] for k in dense if k not in ("fingerprint", "run_seconds", "paths")}
+            out["dense_run_seconds"] = dense.get("run_seconds", 0.0)
         out["paths"] = {"images": str(image_dir), "database": str(v.database),
                         "models": [str(v.sparse(r["seed"])) for r in repeats],
                         "ply": [str(v.ply(r["seed"])) for r in repeats if v.ply(r["seed"]).exists()]}
+        if dense is not None and "paths" in dense:
+            out["paths"]["dense_cloud"] = dense["paths"]["cloud"]
+            out["paths"]["mesh"] = dense["paths"].get("mesh")
         return out
 
     # -------------------------------------------------------------- whole
@@ -355,7 +424,8 @@ class Experiment:
         enhance = sum(r["enhance_seconds"] for r in results if r["run_colmap_seconds"] > 0)
         busy = sum(r["run_seconds"] for r in results) + (total - t_variants)
         geo = sum(r.get("geo_run_seconds", 0.0) for r in results)
-        own = busy - colmap - geo
+        dense = sum(r.get("dense_run_seconds", 0.0) for r in results)
+        own = busy - colmap - geo - dense
         doc = {
             "tiepoint": __version__, "versions": versions(), "images": str(self.images), "command": command,
             "options": self.opts.todict(), "control": control, "variants": results,
@@ -366,12 +436,12 @@ class Experiment:
                 "z_meaningful": not self.gcp.flat_z},
             "summary": summarise(results, control),
             "timing": {"wall_seconds": total, "jobs": jobs, "busy_seconds": busy, "colmap_seconds": colmap,
-                       "georeference_seconds": geo,
+                       "georeference_seconds": geo, "dense_seconds": dense,
                        "enhance_seconds": enhance, "other_seconds": max(own - enhance, 0.0),
                        "overhead_fraction": own / busy if busy else 0.0,
                        "other_fraction": max(own - enhance, 0.0) / busy if busy else 0.0},
         }
-        if colmap == 0.0:  # nothing was reconstructed this time: keep the timing of the run that did it
+        if colmap == 0.0 and dense == 0.0:  # nothing was computed this time: keep the timing of the run that did it
             try:
                 before = json.loads(self.ws.results.read_text())["timing"]
                 if before.get("colmap_seconds", 0) > 0:
@@ -489,6 +559,10 @@ def summarise(results: list[dict[str, Any]], control: str | None) -> dict[str, A
         if vals:
             top = better(r[k] for r in vals)
             wins[k] = [r["name"] for r in vals if r[k] == top]
+    dense = [r for r in cands if r.get("dense_points")]
+    if dense:
+        top = max(r["dense_points"] for r in dense)
+        wins["dense_points"] = [r["name"] for r in dense if r["dense_points"] == top]
     geo = [r for r in cands if (r.get("accuracy") or {}).get("rmse_xy") is not None
            and math.isfinite(r["accuracy"]["rmse_xy"])]
     if geo:
@@ -519,4 +593,11 @@ def summarise(results: list[dict[str, Any]], control: str | None) -> dict[str, A
             else:
                 lines.append(f"The threshold control ({ctrl['name']}) registers {n(ctrl['registered'])} images with "
                              f"{n(ctrl['points3D'])} points: the enhancement beats it.")
+        if "dense_points" in best:
+            top = max(enh, key=lambda r: r.get("dense_points", 0))
+            text = f"Dense cloud: {top['name']} {n(top['dense_points'])} points, the original images " \
+                   f"{n(orig.get('dense_points', 0))}"
+            if ctrl is not None and "dense_points" in ctrl:
+                text += f", the control {n(ctrl['dense_points'])}"
+            lines.append(text + ".")
     return {"winners": wins, "text": " ".join(lines)}

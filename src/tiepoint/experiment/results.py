@@ -19,6 +19,13 @@ ROWS = (
     ("reprojection_error", "Mean reprojection error (px)", "{:.3f}"),
 )
 
+DENSE_ROWS = (
+    ("dense_points", "Dense points", "{:.0f}"),
+    ("mesh_vertices", "Poisson mesh vertices", "{:.0f}"),
+    ("mesh_faces", "Poisson mesh faces", "{:.0f}"),
+    ("dense_seconds", "Dense stage time (s)", "{:.1f}"),
+)
+
 
 def _fmt(value: Any, fmt: str, spread: float | None = None) -> str:
     if value is None or (isinstance(value, float) and not math.isfinite(value)):
@@ -64,6 +71,9 @@ def tables_markdown(doc: dict[str, Any]) -> str:
                          ("control_rmse_xy", "Control residual RMSE XY"), ("control_rmse_z", "Control residual RMSE Z")):
             lines.append(f"| {label} | " + " | ".join(acc(r, k, "{:.3f}") for r in vs) + " |")
         lines.append("| DEM resolution (cm/px) | " + " | ".join(acc(r, "dsm_resolution_cm", "{:.1f}") for r in vs) + " |")
+    if any("dense_points" in r for r in vs):
+        for key, label, fmt in DENSE_ROWS:
+            lines.append(f"| {label} | " + " | ".join(_fmt(r.get(key), fmt) for r in vs) + " |")
     lines.append("| SIFT peak threshold | " + " | ".join(f"{r['peak_threshold']:.5g}" for r in vs) + " |")
     lines.append("| COLMAP time (s) | " + " | ".join(f"{r['colmap_seconds']:.1f}" for r in vs) + " |")
     lines += ["", "## Models (second paper, Tables 2 and 3)", "",
@@ -105,6 +115,8 @@ def tables_markdown(doc: dict[str, Any]) -> str:
               f"Wall time {t['wall_seconds']:.1f} s with {t['jobs']} variant(s) at a time; of "
               f"{t['busy_seconds']:.1f} s of work, COLMAP took {t['colmap_seconds']:.1f} s, the enhancement "
               f"{t['enhance_seconds']:.1f} s, georeferencing with DSM and orthophoto "
-              f"{t.get('georeference_seconds', 0.0):.1f} s and everything else (I/O, statistics, PLY, JSON) "
+              f"{t.get('georeference_seconds', 0.0):.1f} s, "
+              + (f"the dense stage {t['dense_seconds']:.1f} s, " if t.get("dense_seconds") else "")
+              + f"and everything else (I/O, statistics, PLY, JSON) "
               f"{t['other_seconds']:.1f} s ({100 * t['other_fraction']:.1f} %).", ""]
     return "\n".join(lines)

@@ -281,3 +281,60 @@ def make_survey(root: str | Path, spec: SurveySpec | None = None) -> Survey:
             "gsd_m": spec.altitude / f, "images": len(centres)}
     write_atomic(root / "survey.json", json.dumps(meta, indent=2).encode())
     return Survey(root, spec, centres, targets)
+
+
+# ------------------------------------------------------------ checking clouds
+
+
+def _terrain(terrain_npz: str | Path):
+    t = np.load(terrain_npz)
+    return t["height"].astype(np.float64), float(t["x0"]), float(t["y_top"]), float(t["res"])
+
+
+def _bilinear(a: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+    x = np.clip(gx, 0, a.shape[1] - 1.000001)
+    y = np.clip(gy, 0, a.shape[0] - 1.000001)
+    i, j = y.astype(np.int64), x.astype(np.int64)
+    fy, fx = y - i, x - j
+    return (a[i, j] * (1 - fx) * (1 - fy) + a[i, j + 1] * fx * (1 - fy) + a[i + 1, j] * (1 - fx) * fy
+            + a[i + 1, j + 1] * fx * fy)
+
+
+def surface_distance(xyz: np.ndarray, terrain_npz: str | Path) -> np.ndarray:
+    """Distance of each world point (survey frame, N x 3) to the true
+    surface of ``terrain.npz``: the vertical offset from the bilinear height
+    times the cosine of the local slope (exact for a locally planar
+    surface)."""
+    h, x0, y_top, res = _terrain(terrain_npz)
+    gx = (xyz[:, 0] - x0) / res - 0.5
+    gy = (y_top - xyz[:, 1]) / res - 0.5
+    dz_dy, dz_dx = np.gradient(h, res)
+    secant = np.sqrt(1.0 + dz_dx ** 2 + dz_dy ** 2)
+    return np.abs(xyz[:, 2] - _bilinear(h, gx, gy)) / _bilinear(secant, gx, gy)
+
+
+def surface_coverage(xyz: np.ndarray, terrain_npz: str | Path, truth: pycolmap.Reconstruction,
+                     min_views: int = 2) -> float:
+    """Fraction of the cells of ``terrain.npz``'s grid seen by ``min_views``
+    or more true cameras that hold at least one of the points."""
+    h, x0, y_top, res = _terrain(terrain_npz)
+    rows, cols = h.shape
+    yy, xx = np.mgrid[0:rows, 0:cols]
+    ground = np.stack([x0 + (xx.ravel() + 0.5) * res, y_top - (yy.ravel() + 0.5) * res, h.ravel()], 1)
+    seen = np.zeros(len(ground), np.int64)
+    for i in truth.reg_image_ids():
+        im = truth.image(i)
+        cam = truth.camera(im.camera_id)
+        m = np.asarray(im.cam_from_world().matrix(), float)
+        pc = ground @ m[:, :3].T + m[:, 3]
+        front = pc[:, 2] > 0
+        uv = np.full((len(ground), 2), -1.0)
+        uv[front] = cam.img_from_cam(pc[front])
+        seen += front & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] < cam.height)
+    c = np.floor((xyz[:, 0] - x0) / res).astype(np.int64)
+    r = np.floor((y_top - xyz[:, 1]) / res).astype(np.int64)
+    ok = (c >= 0) & (r >= 0) & (c < cols) & (r < rows)
+    covered = np.zeros(rows * cols, bool)
+    covered[r[ok] * cols + c[ok]] = True
+    wanted = seen >= min_views
+    return float((covered & wanted).sum() / max(wanted.sum(), 1))

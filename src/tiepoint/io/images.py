@@ -30,8 +30,11 @@ Image.MAX_IMAGE_PIXELS = None  # our own limit applies, before decoding
 
 #: refuse to decode images above this many pixels (200 MP by default)
 DEFAULT_MAX_PIXELS = 200_000_000
-IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
-_FORMATS = {"JPEG": ".jpg", "PNG": ".png", "TIFF": ".tif", "MPO": ".jpg"}
+#: camera RAW files read through LibRaw (rawpy); TIFF-structured ones keep their EXIF
+RAW_SUFFIXES = {".dng", ".cr2", ".nef", ".nrw", ".arw", ".srf", ".sr2", ".orf", ".rw2", ".pef", ".srw", ".raf",
+                ".3fr", ".erf", ".kdc", ".mos", ".iiq", ".rwl"}
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff"} | RAW_SUFFIXES
+_FORMATS = {"JPEG": ".jpg", "PNG": ".png", "TIFF": ".tif", "MPO": ".jpg", "RAW": ".tif"}
 
 
 class ImageError(Exception):
@@ -53,6 +56,18 @@ class SourceImage:
     def suffix(self) -> str:
         return _FORMATS[self.format]
 
+    @property
+    def output_format(self) -> str:
+        """What an output is written as: the input's format, and a 16-bit
+        TIFF for a camera RAW (nothing writes RAW back)."""
+        return "TIFF" if self.format == "RAW" else self.format
+
+
+def output_name(path: Path) -> Path:
+    """The output file for input ``path``: the same name, or ``.tif`` for a
+    camera RAW."""
+    return path.with_suffix(".tif") if path.suffix.lower() in RAW_SUFFIXES else path
+
 
 def _fail(path: Path, why: str) -> ImageError:
     return ImageError(f"{path}: {why}")
@@ -71,17 +86,23 @@ def read_image(path: str | os.PathLike, max_pixels: int = DEFAULT_MAX_PIXELS) ->
         raise _fail(path, e.strerror or str(e)) from None
     if not raw:
         raise _fail(path, "empty file (0 bytes)")
+    if path.suffix.lower() in RAW_SUFFIXES:
+        return _read_raw(path, raw, max_pixels)
     try:
         with Image.open(path) as probe:
             fmt = probe.format
             width, height = probe.size
+            if fmt == "TIFF":  # Pillow swaps the size for orientations 5-8; the stored size is the tags'
+                width, height = probe.tag_v2.get(256, width), probe.tag_v2.get(257, height)
     except Exception as e:  # Pillow raises many kinds for bad files
         raise _fail(path, f"not a readable image ({type(e).__name__}: {e})") from None
     if fmt not in _FORMATS:
         raise _fail(path, f"unsupported format {fmt}")
     if width * height > max_pixels:
         raise _fail(path, f"{width}x{height} = {width * height} pixels is over the limit of {max_pixels}")
-    arr = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED)
+    arr = _decode_tiff(raw) if fmt == "TIFF" else None
+    if arr is None:
+        arr = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
     if arr is None:
         raise _fail(path, f"{fmt} data could not be decoded (truncated or corrupt)")
     if fmt in ("JPEG", "MPO") and not raw.rstrip(b"\0").endswith(b"\xff\xd9"):
@@ -94,6 +115,68 @@ def read_image(path: str | os.PathLike, max_pixels: int = DEFAULT_MAX_PIXELS) ->
     if arr.dtype not in (np.uint8, np.uint16):
         raise _fail(path, f"unsupported sample type {arr.dtype}")
     return SourceImage(path, arr, "JPEG" if fmt == "MPO" else fmt, raw)
+
+
+def _decode_tiff(raw: bytes) -> np.ndarray | None:
+    """The first page of a TIFF in its stored layout, BGR(A) like OpenCV
+    (whose TIFF decoder applies the orientation tag even when told not to),
+    or None for a layout this does not handle (OpenCV then tries)."""
+    import tifffile
+
+    try:
+        with tifffile.TiffFile(io.BytesIO(raw)) as tf:
+            page = tf.pages[0]
+            arr = page.asarray()
+            photometric = int(page.photometric)
+            planar = int(page.planarconfig)
+            cmap = page.colormap if photometric == 3 else None
+            bits = page.bitspersample
+    except Exception:
+        return None
+    if planar == 2 and arr.ndim == 3:
+        arr = np.moveaxis(arr, 0, -1)
+    if arr.dtype not in (np.uint8, np.uint16):
+        return None
+    if photometric == 3 and cmap is not None:  # palette
+        rgb = np.moveaxis(np.asarray(cmap)[:, arr], 0, -1)
+        arr = (rgb >> 8).astype(np.uint8) if bits <= 8 else rgb.astype(np.uint16)
+    elif photometric == 0:  # white is zero
+        arr = np.iinfo(arr.dtype).max - arr
+    elif photometric == 5 and arr.ndim == 3 and arr.shape[2] >= 4:  # CMYK
+        top = float(np.iinfo(arr.dtype).max)
+        c, m, y, k = (arr[..., i].astype(np.float64) / top for i in range(4))
+        arr = np.round(np.stack([(1 - c) * (1 - k), (1 - m) * (1 - k), (1 - y) * (1 - k)], -1) * top).astype(arr.dtype)
+    elif photometric not in (1, 2):
+        return None
+    if arr.ndim == 3 and arr.shape[2] == 2:  # grey + alpha: as OpenCV, drop nothing, keep both as BGRA-less grey
+        return None
+    if arr.ndim == 3 and arr.shape[2] > 4:
+        return None
+    if arr.ndim == 3:
+        arr = cv2.cvtColor(arr, cv2.COLOR_RGB2BGR if arr.shape[2] == 3 else cv2.COLOR_RGBA2BGRA)
+    return np.ascontiguousarray(arr)
+
+
+def _read_raw(path: Path, raw: bytes, max_pixels: int) -> SourceImage:
+    """A camera RAW developed by LibRaw (rawpy) to 16-bit RGB: camera white
+    balance, no automatic brightening, sRGB primaries and tone curve, and
+    the sensor's stored layout (LibRaw's rotation by the orientation flag is
+    turned off, as for every other format: the tag is kept instead)."""
+    try:
+        import rawpy
+    except ImportError:  # pragma: no cover - rawpy is a dependency
+        raise _fail(path, "camera RAW needs the rawpy package") from None
+    try:
+        with rawpy.imread(io.BytesIO(raw)) as r:
+            h, w = r.sizes.height, r.sizes.width
+            if h * w > max_pixels:
+                raise _fail(path, f"{w}x{h} = {w * h} pixels is over the limit of {max_pixels}")
+            rgb = r.postprocess(use_camera_wb=True, output_bps=16, no_auto_bright=True, user_flip=0)
+    except ImageError:
+        raise
+    except Exception as e:  # LibRaw's errors: unsupported, truncated, corrupt
+        raise _fail(path, f"not a readable camera RAW ({type(e).__name__}: {e})") from None
+    return SourceImage(path, np.ascontiguousarray(rgb), "RAW", raw)
 
 
 # ----------------------------------------------------------------- metadata
@@ -166,34 +249,87 @@ def _splice_png(encoded: bytes, source: bytes) -> bytes:
     return head + b"".join(keep) + b"".join(c for _, c in chunks[1:])
 
 
+# IFD0 tags that describe the pixel data: written anew, never copied
+_TIFF_STRUCTURE = {254, 255, 256, 257, 258, 259, 262, 266, 273, 277, 278, 279, 280, 281, 284, 317, 320, 322, 323,
+                   324, 325, 330, 338, 339, 340, 341, 347, 530, 531, 532, 34665, 34853, 40965}
+_DNG_TAGS = range(50706, 52600)  # DNG's own tags: the developed output is not a DNG
+
+
+def _tiff_ifd0(data: bytes) -> "Image.Exif":
+    """IFD0 of a TIFF-structured file (TIFF, DNG and TIFF-based RAWs), read
+    without decoding it (Pillow cannot open a DNG)."""
+    exif = Image.Exif()
+    exif.load(data)
+    return exif
+
+
+def _tiff_source_tags(source: bytes) -> tuple[dict, dict, str]:
+    """IFD0 tags (value, type) of a TIFF-structured file that are not about
+    its pixel layout, its EXIF and GPS sub-IFDs, and its byte order."""
+    exif = _tiff_ifd0(source)
+    info = exif._info  # the directory, with each tag's TIFF type
+    keep = {t: (info[t], info.tagtype.get(t)) for t in info if t not in _TIFF_STRUCTURE and t not in _DNG_TAGS}
+    sub = {0x8769: dict(exif.get_ifd(0x8769)), 0x8825: dict(exif.get_ifd(0x8825))}
+    return keep, sub, "<" if source[:2] == b"II" else ">"
+
+
+def tiff_bytes(pixels: np.ndarray, tags: dict | None = None, sub_ifds: dict | None = None,
+               byte_order: str = "<", deflate: bool = False, photometric: int | None = None) -> bytes:
+    """A baseline TIFF of ``pixels`` (H x W grey or H x W x C, uint8 or
+    uint16, one strip) carrying ``tags`` (``{tag: (value, type or None)}``)
+    in IFD0 and the EXIF (0x8769) and GPS (0x8825) sub-IFDs given as dicts,
+    serialised by Pillow's TIFF directory writer.  Pillow's own TIFF encoder
+    has no 16-bit colour mode; this writes the samples directly.
+    ``photometric`` overrides the colour interpretation (grey or RGB from
+    the shape by default).  Multi-value BYTE tags must be given as bytes."""
+    from PIL import TiffImagePlugin, TiffTags
+
+    if pixels.dtype not in (np.uint8, np.uint16):
+        raise ValueError(f"TIFF output must be 8 or 16 bit, not {pixels.dtype}")
+    h, w = pixels.shape[:2]
+    spp = 1 if pixels.ndim == 2 else pixels.shape[2]
+    data = np.ascontiguousarray(pixels.astype(pixels.dtype.newbyteorder(byte_order), copy=False)).tobytes()
+    if deflate:
+        import zlib
+
+        data = zlib.compress(data, 6)
+    prefix = b"II" if byte_order == "<" else b"MM"
+    ifd = TiffImagePlugin.ImageFileDirectory_v2(prefix=prefix)
+    for tag, (value, typ) in (tags or {}).items():
+        if typ is not None:
+            ifd.tagtype[tag] = typ
+        ifd[tag] = value
+    bits = 8 * pixels.dtype.itemsize
+    ifd[256], ifd[257] = w, h
+    ifd[258] = (bits,) * spp if spp > 1 else bits
+    ifd[259] = 8 if deflate else 1
+    ifd[262] = photometric if photometric is not None else (1 if spp <= 2 else 2)  # BlackIsZero or RGB
+    ifd[277] = spp
+    ifd[278] = h
+    ifd[284] = 1
+    if spp in (2, 4):
+        ifd[338] = 2  # an unassociated alpha channel
+    ifd.tagtype[273] = ifd.tagtype[279] = TiffTags.LONG
+    ifd[273] = 0  # made absolute by Pillow: the strip follows the directory
+    ifd[279] = len(data)
+    for tag, values in (sub_ifds or {}).items():
+        if values:
+            ifd.tagtype[tag] = TiffTags.LONG
+            ifd[tag] = values
+    head = prefix + (b"\x2a\x00" if byte_order == "<" else b"\x00\x2a") + (8).to_bytes(4, "little" if byte_order == "<" else "big")
+    return head + ifd.tobytes(8) + data
+
+
 def _tiff_bytes(pixels: np.ndarray, source: bytes) -> bytes:
-    """TIFF through Pillow where it can keep EXIF, XMP and ICC (8-bit and
-    grey), else OpenCV (16-bit colour), which keeps none: the metadata check
-    then refuses an output whose original had any."""
+    """TIFF with the original's IFD0 tags (make, model, orientation, XMP,
+    ICC, resolution ...) and its EXIF and GPS sub-IFDs; deflate-compressed
+    when the original was compressed at all, else uncompressed."""
     try:
-        with Image.open(io.BytesIO(source)) as src:
-            exif = src.getexif()
-            icc = src.info.get("icc_profile")
-            compression = src.info.get("compression", "raw")
-            xmp = src.tag_v2.get(700) if hasattr(src, "tag_v2") else None
+        tags, sub, order = _tiff_source_tags(source)
+        compressed = _tiff_ifd0(source).get(259, 1) not in (1, None)
     except Exception:
-        exif, icc, compression, xmp = None, None, "raw", None
-    if pixels.dtype == np.uint8 or pixels.ndim == 2:
-        im = Image.fromarray(pixels)
-        buf = io.BytesIO()
-        kwargs = {"compression": compression if compression in ("raw", "tiff_lzw", "tiff_deflate") else "raw"}
-        if exif:
-            kwargs["exif"] = exif
-        if icc:
-            kwargs["icc_profile"] = icc
-        if xmp:
-            kwargs["tiffinfo"] = {700: xmp}
-        im.save(buf, "TIFF", **kwargs)
-        return buf.getvalue()
-    ok, enc = cv2.imencode(".tif", _to_bgr(pixels))
-    if not ok:
-        raise ValueError("TIFF encoding failed")
-    return enc.tobytes()
+        tags, sub, order, compressed = {}, {}, "<", False
+    return tiff_bytes(pixels, tags, sub, order, deflate=compressed)
 
 
 def _to_bgr(pixels: np.ndarray) -> np.ndarray:
@@ -216,9 +352,16 @@ def encode_like(source: SourceImage, pixels: np.ndarray, jpeg_quality: int = 95)
     if source.format == "PNG":
         ok, enc = cv2.imencode(".png", _to_bgr(pixels), [cv2.IMWRITE_PNG_COMPRESSION, 6])
         return _splice_png(enc.tobytes(), source.raw)
-    if source.format == "TIFF":
+    if source.format in ("TIFF", "RAW"):
+        if source.format == "RAW" and not _tiff_structured(source.raw):
+            raise ValueError("this RAW format keeps its EXIF outside a TIFF structure, which Tiepoint cannot "
+                             "copy: refusing to write an output without the camera's metadata")
         return _tiff_bytes(pixels, source.raw)
     raise ValueError(f"cannot write format {source.format}")
+
+
+def _tiff_structured(data: bytes) -> bool:
+    return data[:4] in (b"II*\x00", b"MM\x00*")
 
 
 _TIFF_KEEP = (271, 272, 274, 305, 306, 315, 33432)  # make, model, orientation, software, date, artist, copyright
@@ -232,13 +375,14 @@ def metadata_blocks(data: bytes, fmt: str) -> list:
         return jpeg_metadata(data)
     if fmt == "PNG":
         return [c for k, c in _png_chunks(data) if k in _PNG_KEEP and k != b"tIME"]
-    with Image.open(io.BytesIO(data)) as im:
-        exif = im.getexif()
-        out = [(t, exif.get(t)) for t in _TIFF_KEEP if t != 305]
-        out.append(sorted(exif.get_ifd(0x8769).items()))
-        out.append(sorted(exif.get_ifd(0x8825).items()))
-        out.append(im.info.get("icc_profile"))
-        out.append(im.tag_v2.get(700) if hasattr(im, "tag_v2") else None)
+    if fmt == "RAW" and not _tiff_structured(data):
+        return [data[:0]]  # nothing Tiepoint can read, so nothing an output could keep
+    exif = _tiff_ifd0(data)
+    out = [(t, exif.get(t)) for t in _TIFF_KEEP if t != 305]
+    out.append(sorted(exif.get_ifd(0x8769).items()))
+    out.append(sorted(exif.get_ifd(0x8825).items()))
+    out.append(exif.get(34675))  # ICC profile
+    out.append(exif.get(700))  # XMP
     return out
 
 

@@ -54,6 +54,8 @@ MEASURES = (("images", "Images", 0), ("keypoints", "Keypoints per image", 0), ("
             ("models", "Separate models", 0), ("registered", "Registered images", 0), ("points3D", "3D points", 0),
             ("observations", "Tie points", 0), ("track_length", "Mean track length", 2),
             ("reprojection_error", "Mean reprojection error (px)", 3))
+DENSE = (("dense_points", "Dense points", 0), ("mesh_vertices", "Poisson mesh vertices", 0),
+         ("mesh_faces", "Poisson mesh faces", 0), ("dense_seconds", "Dense stage time (s)", 1))
 QUALITY = (("entropy", "E"), ("sd", "SD"), ("psnr", "PSNR"), ("ambe", "AMBE"), ("fuzziness", "γ"),
            ("colorfulness", "CM"), ("cef", "CEF"), ("edge_count", "Sobel edges"))
 
@@ -112,6 +114,12 @@ def _reconstruction_table(vs: list[dict[str, Any]], winners: dict[str, list[str]
         for key, label, digits in (("position_median_pct", "Camera position error, median (% of spread)", 2),
                                    ("rotation_median_deg", "Camera rotation error, median (°)", 3)):
             cells = "".join(_cell((v.get("pose") or {}).get(key), digits) for v in vs)
+            rows.append(f"<tr><th>{label}</th>{cells}</tr>")
+    if any("dense_points" in v for v in vs):
+        for key, label, digits in DENSE:
+            cells = "".join(_cell(v.get(key), digits, key == "dense_points" and v["name"] in winners.get(key, []))
+                            .replace("<td ", f'<td data-variant="{_esc(v["name"])}" data-key="{key}" ', 1)
+                            for v in vs)
             rows.append(f"<tr><th>{label}</th>{cells}</tr>")
     rows.append("<tr><th>SIFT peak threshold</th>" + "".join(_cell(v["peak_threshold"], 5) for v in vs) + "</tr>")
     rows.append("<tr><th>COLMAP time (s)</th>" + "".join(_cell(v["colmap_seconds"], 1) for v in vs) + "</tr>")
