@@ -197,6 +197,9 @@ def test_dense_survey_accuracy_and_coverage(truth_model, survey, tmp_path):
                             DenseOptions(jobs=2, mesh=False))
     xyz = load_points(res["paths"]["cloud"])
     assert len(xyz) == res["dense_points"] > 100_000
+    same, rgb = load_points(res["paths"]["cloud"], colours=True)
+    assert np.array_equal(same, xyz) and rgb.dtype == np.uint8 and rgb.shape == xyz.shape
+    assert 40 < rgb.mean() < 230  # the renders' colours, not the zeros of a missing column
     gsd = json.loads((survey.root / "survey.json").read_text())["gsd_m"]
     dist = surface_distance(xyz, survey.root / "terrain.npz")
     assert np.median(dist) < 0.5 * gsd  # the issue asks for below 1 GSD; measured 0.33
@@ -270,6 +273,13 @@ def test_compare_dense_and_dense_command(experiment, tmp_path):
     again = {v["name"]: v for v in json.loads((copy / "results.json").read_text())["variants"]}
     assert all(again[n]["dense_run_seconds"] == 0 and again[n]["dense_points"] == by[n]["dense_points"]
                for n in by)
+    # the report shows the dense figures and the clouds
+    assert main(["report", str(copy)]) == 0
+    html = (copy / "report.html").read_text()
+    assert "<h2>Dense clouds</h2>" in html and "Dense points" in html
+    from tiepoint.report.html import dense_figure
+
+    assert dense_figure(doc)[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_dense_command_on_a_bare_model(truth_model, survey, tmp_path, capsys):

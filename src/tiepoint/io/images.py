@@ -159,9 +159,10 @@ def _decode_tiff(raw: bytes) -> np.ndarray | None:
 
 def _read_raw(path: Path, raw: bytes, max_pixels: int) -> SourceImage:
     """A camera RAW developed by LibRaw (rawpy) to 16-bit RGB: camera white
-    balance, no automatic brightening, sRGB primaries and tone curve, and
-    the sensor's stored layout (LibRaw's rotation by the orientation flag is
-    turned off, as for every other format: the tag is kept instead)."""
+    balance, no automatic brightening, sRGB primaries with LibRaw's default
+    BT.709 tone curve, and the sensor's stored layout (LibRaw's rotation by
+    the orientation flag is turned off, as for every other format: the tag
+    is kept instead)."""
     try:
         import rawpy
     except ImportError:  # pragma: no cover - rawpy is a dependency

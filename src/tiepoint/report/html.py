@@ -222,6 +222,26 @@ def _clouds(vs: list[dict[str, Any]]) -> str:
     return "\n".join(out)
 
 
+def dense_figure(doc: dict[str, Any]) -> bytes | None:
+    """Top views of every variant's dense cloud (colours as fused), or None
+    when no variant has one."""
+    from ..sfm.dense import load_points
+
+    clouds = []
+    for v in doc["variants"]:
+        ply = (v.get("paths") or {}).get("dense_cloud")
+        if not ply or not Path(ply).exists():
+            continue
+        xyz, rgb = load_points(Path(ply), colours=True)
+        cams = np.zeros((0, 3))
+        models = v["paths"].get("models") or []
+        if models and (Path(models[0]) / "0" / "images.bin").exists():
+            rec = pycolmap.Reconstruction(Path(models[0]) / "0")
+            cams = np.array([rec.image(i).projection_center() for i in rec.reg_image_ids()]).reshape(-1, 3)
+        clouds.append((f"{v['name']}: {len(xyz):,} points", xyz, rgb, cams))
+    return plots.cloud_tops(clouds) if clouds else None
+
+
 def _accuracy(doc: dict[str, Any]) -> str:
     import rasterio
 
@@ -319,6 +339,11 @@ def build_report(workspace: str | Path) -> Path:
               _per_image_table(vs)]
     parts += ["<h2>Sparse clouds</h2>", "<p>Top and side views (principal axes of each model), colours from the "
               "original images, cameras as red triangles.</p>", _clouds(vs)]
+    dense = dense_figure(doc)
+    if dense is not None:
+        parts += ["<h2>Dense clouds</h2>", "<p>Top views of each variant's fused cloud (principal axes of each "
+                  "model), colours from the original images.</p>",
+                  f"<figure>{_img(dense, 'image/png', 'dense clouds')}</figure>"]
     t = doc["timing"]
     elapsed = time.perf_counter() - t0
     parts += ["<h2>Where the time went</h2>",

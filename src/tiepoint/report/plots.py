@@ -66,6 +66,27 @@ def histograms(original: np.ndarray, enhanced: np.ndarray) -> bytes:
     return _png(fig)
 
 
+def _principal_frame(xyz: np.ndarray, centres: np.ndarray, max_points: int, rgb: np.ndarray):
+    """A cloud in its principal axes (the smallest variance "up", cameras
+    above the ground, right-handed so a top view is not mirrored), robust to
+    strays (the farthest 1 % from the median dropped) and subsampled to
+    ``max_points`` with a fixed seed."""
+    med = np.median(xyz, 0)
+    d = np.linalg.norm(xyz - med, axis=1)
+    keep = d <= np.quantile(d, 0.99)
+    xyz, rgb = xyz[keep], rgb[keep]
+    if len(xyz) > max_points:
+        idx = np.random.default_rng(0).choice(len(xyz), max_points, replace=False)
+        xyz, rgb = xyz[idx], rgb[idx]
+    centre = xyz.mean(0)
+    _, _, vt = np.linalg.svd(np.vstack([xyz, centres]) - centre, full_matrices=False)
+    if len(centres) and ((centres - centre) @ vt[2]).mean() < 0:
+        vt[2] = -vt[2]
+    vt[1] = np.cross(vt[2], vt[0])
+    c = (centres - centre) @ vt.T if len(centres) else np.zeros((0, 3))
+    return (xyz - centre) @ vt.T, rgb, c
+
+
 def cloud_views(xyz: np.ndarray, rgb: np.ndarray, centres: np.ndarray, title: str, max_points: int = 30000) -> bytes:
     """A top view and a side view of a sparse cloud, points in their colours
     and camera centres in red.  The axes are the model's principal axes."""
@@ -75,22 +96,7 @@ def cloud_views(xyz: np.ndarray, rgb: np.ndarray, centres: np.ndarray, title: st
             ax.text(0.5, 0.5, "no model", ha="center", va="center")
             ax.set_axis_off()
         return _png(fig)
-    # robust extent: drop the farthest 1 % of points from the median
-    med = np.median(xyz, 0)
-    d = np.linalg.norm(xyz - med, axis=1)
-    keep = d <= np.quantile(d, 0.99)
-    xyz, rgb = xyz[keep], rgb[keep]
-    if len(xyz) > max_points:
-        idx = np.random.default_rng(0).choice(len(xyz), max_points, replace=False)
-        xyz, rgb = xyz[idx], rgb[idx]
-    centre = xyz.mean(0)
-    # principal axes: the smallest variance is "up" for a survey block
-    _, _, vt = np.linalg.svd(np.vstack([xyz, centres]) - centre, full_matrices=False)
-    if len(centres) and ((centres - centre) @ vt[2]).mean() < 0:
-        vt[2] = -vt[2]  # cameras above the ground in the side view
-    vt[1] = np.cross(vt[2], vt[0])  # a right-handed frame, so the top view is not mirrored
-    p = (xyz - centre) @ vt.T
-    c = (centres - centre) @ vt.T if len(centres) else np.zeros((0, 3))
+    p, rgb, c = _principal_frame(xyz, centres, max_points, rgb)
     for ax, (i, j), label in ((axes[0], (0, 1), "top view"), (axes[1], (0, 2), "side view")):
         ax.scatter(p[:, i], p[:, j], s=1.5, c=rgb / 255.0, linewidths=0)
         if len(c):
@@ -100,6 +106,29 @@ def cloud_views(xyz: np.ndarray, rgb: np.ndarray, centres: np.ndarray, title: st
         ax.set_xticks([])
         ax.set_yticks([])
         ax.set_facecolor("#f3f4f6")
+    fig.tight_layout()
+    return _png(fig)
+
+
+def cloud_tops(clouds: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]], max_points: int = 120_000,
+               columns: int = 4) -> bytes:
+    """Top views of several clouds side by side (``(title, xyz, rgb 0-255,
+    camera centres)`` each, in its own principal axes), for dense clouds of
+    the variants of one experiment."""
+    rows = max(1, -(-len(clouds) // columns))
+    cols = max(1, min(columns, len(clouds)))
+    fig, axes = plt.subplots(rows, cols, figsize=(3.3 * cols, 3.0 * rows), squeeze=False)
+    for ax in axes.flat:
+        ax.set_axis_off()
+    for ax, (title, xyz, rgb, centres) in zip(axes.flat, clouds):
+        ax.set_title(title, fontsize=9)
+        if len(xyz) < 3:
+            ax.text(0.5, 0.5, "no cloud", ha="center", va="center", transform=ax.transAxes)
+            continue
+        p, col, c = _principal_frame(np.asarray(xyz, float), np.asarray(centres, float).reshape(-1, 3),
+                                     max_points, np.asarray(rgb, float))
+        ax.scatter(p[:, 0], p[:, 1], s=0.3, c=col / 255.0, linewidths=0, rasterized=True)
+        ax.set_aspect("equal", adjustable="datalim")
     fig.tight_layout()
     return _png(fig)
 

@@ -334,9 +334,10 @@ def _patch_match_cuda(out: Path, rec: pycolmap.Reconstruction, sources: dict[int
     pycolmap.patch_match_stereo(out, options=po)
 
 
-def load_points(ply: Path) -> np.ndarray:
+def load_points(ply: Path, colours: bool = False):
     """The xyz columns of a fused PLY (binary little-endian, as COLMAP
-    writes it), N x 3 float64."""
+    writes it), N x 3 float64; with ``colours``, also its red, green and
+    blue columns (N x 3 uint8, zeros where the file has none)."""
     data = Path(ply).read_bytes()
     end = data.find(b"end_header\n")
     if not data.startswith(b"ply") or end < 0:
@@ -356,4 +357,10 @@ def load_points(ply: Path) -> np.ndarray:
         elif parts[:1] == ["property"] and in_vertex:
             fields.append((parts[2], "<" + sizes[parts[1]]))
     arr = np.frombuffer(data, dtype=np.dtype(fields), count=n, offset=end + len(b"end_header\n"))
-    return np.stack([arr["x"], arr["y"], arr["z"]], axis=1).astype(np.float64)
+    xyz = np.stack([arr["x"], arr["y"], arr["z"]], axis=1).astype(np.float64)
+    if not colours:
+        return xyz
+    names = arr.dtype.names
+    rgb = (np.stack([arr[c] for c in ("red", "green", "blue")], axis=1).astype(np.uint8)
+           if all(c in names for c in ("red", "green", "blue")) else np.zeros((n, 3), np.uint8))
+    return xyz, rgb

@@ -1,0 +1,44 @@
+"""The dense clouds of one or more experiment workspaces (run with
+``--dense``): a Markdown table of sparse and dense figures per variant, and
+optionally the report's top-view figure of the clouds as a PNG.
+
+    python benchmarks/dense_figure.py ws-sofa [ws-buu ...] [--png docs/dense-sofa.png]
+
+With several workspaces and ``--png``, the figure is of the first.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from tiepoint.io.images import write_atomic
+from tiepoint.report.html import dense_figure
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("workspaces", nargs="+")
+    ap.add_argument("--png", help="write the first workspace's figure here")
+    args = ap.parse_args()
+    print("| Set | variant | registered | sparse points | dense points | mesh faces | dense s | vs original |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    for ws in args.workspaces:
+        doc = json.loads((Path(ws) / "results.json").read_text())
+        base = next((v.get("dense_points") for v in doc["variants"] if v["name"] == "original"), None)
+        for v in doc["variants"]:
+            if "dense_points" not in v:
+                continue
+            ratio = f"{v['dense_points'] / base:.2f}x" if base else ""
+            print(f"| {Path(ws).name} | {v['name']} | {v['registered']:.0f}/{v['images']} | {v['points3D']:,.0f} | "
+                  f"{v['dense_points']:,} | {v['mesh_faces']:,} | {v['dense_seconds']:.0f} | {ratio} |")
+    if args.png:
+        png = dense_figure(json.loads((Path(args.workspaces[0]) / "results.json").read_text()))
+        if png is None:
+            raise SystemExit(f"{args.workspaces[0]}: no dense clouds (run compare with --dense)")
+        write_atomic(args.png, png)
+
+
+if __name__ == "__main__":
+    main()
