@@ -71,7 +71,7 @@ def main() -> None:
     # is the time an affine function of the pixels (a fixed part plus a part per megapixel)?
     import numpy as np
 
-    for key, label in (("depth_maps", "depth maps"), (None, "whole stage")):
+    for key, label in (("depth_maps", "depth maps"), (None, "whole stage")) if len(rows) >= 3 else ():
         y = np.array([d["steps"].get(key, 0) if key else d["seconds"] for d in rows])
         x = np.array([d["megapixels"] for d in rows])
         b, a = np.polyfit(x, y, 1)

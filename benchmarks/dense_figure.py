@@ -22,17 +22,24 @@ def main() -> None:
     ap.add_argument("workspaces", nargs="+")
     ap.add_argument("--png", help="write the first workspace's figure here")
     args = ap.parse_args()
-    print("| Set | variant | registered | sparse points | dense points | mesh faces | dense s | vs original |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    print("| Set | variant | registered | sparse points | dense points | mesh faces | dense s | vs original "
+          "| vs control |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
     for ws in args.workspaces:
         doc = json.loads((Path(ws) / "results.json").read_text())
-        base = next((v.get("dense_points") for v in doc["variants"] if v["name"] == "original"), None)
+        dense = {v["name"]: v.get("dense_points") for v in doc["variants"]}
+        base, control = dense.get("original"), dense.get(doc.get("control") or "")
+
+        def ratio(n, d):
+            return f"{n / d:.2f}x" if d else ""
+
         for v in doc["variants"]:
             if "dense_points" not in v:
                 continue
-            ratio = f"{v['dense_points'] / base:.2f}x" if base else ""
-            print(f"| {Path(ws).name} | {v['name']} | {v['registered']:.0f}/{v['images']} | {v['points3D']:,.0f} | "
-                  f"{v['dense_points']:,} | {v['mesh_faces']:,} | {v['dense_seconds']:.0f} | {ratio} |")
+            n = v["dense_points"]
+            name = v["name"] + (" (control)" if v["name"] == doc.get("control") else "")
+            print(f"| {Path(ws).name} | {name} | {v['registered']:.0f}/{v['images']} | {v['points3D']:,.0f} | "
+                  f"{n:,} | {v['mesh_faces']:,} | {v['dense_seconds']:.0f} | {ratio(n, base)} | {ratio(n, control)} |")
     if args.png:
         png = dense_figure(json.loads((Path(args.workspaces[0]) / "results.json").read_text()))
         if png is None:

@@ -91,6 +91,27 @@ def test_same_seed_same_numbers_and_resume(experiment, survey):
             assert a[key] == b[key]
         assert b["run_colmap_seconds"] == 0.0 and b["geo_run_seconds"] == 0.0  # every stage was up to date
         assert a["accuracy"]["rmse_xy"] == b["accuracy"]["rmse_xy"]
+    assert again["timing"]["resumed"] is True  # nothing was computed: the timing of the run that did it
+
+
+def test_resume_that_redoes_georeferencing_reports_its_own_time(experiment, survey, tmp_path):
+    """Regression: a resumed run that redid only the georeferencing (another
+    check point split) kept the earlier run's timing, whose georeferencing
+    time was someone else's."""
+    import shutil
+
+    ws, doc, _ = experiment
+    copy = tmp_path / "ws"
+    shutil.copytree(ws, copy)
+    check = doc["gcp"]["control"][:1]
+    again = Experiment(survey.dark, copy, ExperimentOptions(methods=["clahe"], thresholds=[0.002],
+                                                            reference_images=survey.bright,
+                                                            reference_model=survey.truth, check=check,
+                                                            gcp=survey.root / "gcp_list.txt", jobs=1)).run()
+    assert again["gcp"]["check"] == check
+    t = again["timing"]
+    assert "resumed" not in t and t["colmap_seconds"] == 0.0 and t["georeference_seconds"] > 0
+    assert t["georeference_seconds"] == pytest.approx(sum(v["geo_run_seconds"] for v in again["variants"]))
 
 
 def test_fresh_run_is_bit_identical(survey, tmp_path, experiment):

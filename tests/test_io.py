@@ -148,3 +148,14 @@ def test_atomic_write_leaves_no_partial_file(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["x.bin"]
     write_atomic(target, b"new")
     assert target.read_bytes() == b"new"
+
+
+def test_atomic_write_gives_the_permissions_of_a_plain_write(tmp_path):
+    """Regression: outputs were left with the temporary file's 0600, so
+    another user, a web server or an OpenDroneMap container could not read
+    them."""
+    plain = tmp_path / "plain.bin"
+    plain.write_bytes(b"x")
+    out = tmp_path / "atomic.bin"
+    write_atomic(out, b"x")
+    assert (out.stat().st_mode & 0o777) == (plain.stat().st_mode & 0o777)

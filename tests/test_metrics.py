@@ -155,3 +155,48 @@ def test_edges_equal_a_direct_reference(shape):
     ax, ay = np.abs(np.round(bx * 2040)), np.abs(np.round(by * 2040))
     ref = e & (((ax >= ay) & (b > left) & (b >= right)) | ((ay >= ax) & (b > up) & (b >= down)))
     assert np.array_equal(sobel_edges(g), ref)
+
+
+def test_grey_levels_of_every_8bit_colour():
+    """The metrics' grey level of uint8 RGB is Y of YIQ rounded half up,
+    ``(298936 R + 587043 G + 114021 B + 500000) // 10^6`` in exact integers;
+    the table-and-shift kernel that computes it must agree on all 2^24
+    colours, not only on the ones a test image happens to contain."""
+    from tiepoint.methods.colour import grey8
+
+    v = np.arange(256, dtype=np.int64)
+    r, g, b = np.meshgrid(v, v, v, indexing="ij")
+    exact = ((298936 * r + 587043 * g + 114021 * b + 500000) // 1000000).reshape(4096, 4096)
+    rgb = np.stack([r, g, b], -1).reshape(4096, 4096, 3).astype(np.uint8)
+    assert np.array_equal(grey8(rgb), exact.astype(np.uint8))
+    # and the metric's histogram of them: each level's count worked out from the formula
+    assert all_metrics(rgb)["original"]["mean"] == pytest.approx(exact.mean(), rel=1e-12)
+
+
+def test_edges_at_the_borders_and_on_plateaus():
+    """Worked by hand: a vertical step between columns 2 and 3 of a 5 x 6
+    image gives b = (4 x 255)^2 in columns 2 and 3 and nothing elsewhere;
+    thinning keeps column 2 only (strictly above its left neighbour, equal
+    to its right one), in every row including the replicated first and last."""
+    g = np.zeros((5, 6), np.uint8)
+    g[:, 3:] = 255
+    e = sobel_edges(g)
+    assert e[:, 2].all() and e.sum() == 5
+    assert sobel_edges(g, thinning=False)[:, 2:4].all() and sobel_edges(g, thinning=False).sum() == 10
+    # a step at the very first column: the border pixel is never strictly above its outer neighbour
+    g = np.zeros((4, 5), np.uint8)
+    g[:, 1:] = 255
+    assert sobel_edges(g).sum() == 0 and sobel_edges(g, thinning=False)[:, :2].all()
+
+
+@pytest.mark.parametrize("shape", [(120, 160), (7, 5), (1, 9), (40, 1), (2, 2)])
+def test_edge_count_from_rgb_rows_equals_the_grey_plane_path(shape):
+    """edge_stats of uint8 RGB makes grey rows on the fly; it must count the
+    same edges as the edge map of the grey plane, borders included."""
+    from tiepoint.metrics import edge_stats
+
+    rng = np.random.default_rng(11)
+    rgb = (rng.random(shape + (3,)) * 255).astype(np.uint8)
+    for image in (rgb, np.ascontiguousarray(rgb[..., ::-1]), np.repeat(rgb[..., :1], 3, axis=2)):
+        n, density = edge_stats(image)
+        assert n == int(sobel_edges(image).sum()) and density == n / (shape[0] * shape[1])

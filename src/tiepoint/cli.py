@@ -24,6 +24,7 @@ EXAMPLES = {
   tiepoint enhance dark/ out/ --method "sigmoid, clahe clip=3, autocontrast, bilateral on=luma"
   tiepoint enhance survey/ enhanced/ --jobs 8 --json        # a second run skips what is up to date
   tiepoint enhance survey/ enhanced/ --scheduler tcp://10.0.0.5:8786
+  tiepoint enhance raw/ tiff/ --method "gamma g=1"         # develop DNG/NEF/CR2 ... to 16-bit TIFF, unchanged
 """,
     "frames": """examples:
   tiepoint frames tunnel.mp4 frames/ --fps 2            # 2 frames a second from 60 fps video
@@ -547,7 +548,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("enhance", help="enhance an image or a folder", epilog=EXAMPLES["enhance"], formatter_class=fmt,
                        description="Enhance an image file or every image in a folder (sub-folders mirrored). "
-                       "Outputs keep the input's format, bit depth, size, pixel layout and metadata.")
+                       "Outputs keep the input's format, bit depth, size, pixel layout and metadata; a camera "
+                       "RAW (DNG, CR2, NEF, ARW ...) is developed to a 16-bit TIFF that keeps its metadata.")
     e.add_argument("input")
     e.add_argument("output")
     e.add_argument("--method", "-m", default="proposed", help="a method name (tiepoint methods) or a pipeline string")

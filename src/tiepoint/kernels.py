@@ -21,6 +21,12 @@ CR, CG, CB = np.float32(_C[0]), np.float32(_C[1]), np.float32(_C[2])
 _F0, _F1 = np.float32(0.0), np.float32(1.0)
 # Y weights as integers over 10^6: exact Y of 8-bit values, rounded half up
 IWR, IWG, IWB = 298936, 587043, 114021
+# The same rounding without a division: per-channel tables of w x v x 2^20 / 10^6
+# (rounded), summed and shifted.  (Y8_LUT[0][r] + Y8_LUT[1][g] + Y8_LUT[2][b] + 2^19) >> 20
+# equals (IWR r + IWG g + IWB b + 500000) // 10^6 for every one of the 2^24 colours
+# (checked exhaustively in tests/test_metrics.py).
+_V = np.arange(256, dtype=np.int64)
+Y8_LUT = np.stack([(w * _V * (1 << 20) + 500_000) // 1_000_000 for w in (IWR, IWG, IWB)]).astype(np.int32)
 
 
 @nb.njit(**_JIT)
@@ -224,12 +230,17 @@ def sum_sq_diff8(a, b):
 
 
 @nb.njit(**_JIT)
-def grey_plane8(img, out):
+def grey_plane8(img, lut, out):
+    """Y of YIQ of uint8 RGB, rounded half up, through the tables ``lut``
+    (:data:`Y8_LUT`)."""
     h, w, _ = img.shape
+    lr, lg, lb = lut[0], lut[1], lut[2]
+    half = np.int32(1 << 19)
     for i in range(h):
+        row = img[i]
+        o = out[i]
         for j in range(w):
-            out[i, j] = (IWR * np.int64(img[i, j, 0]) + IWG * np.int64(img[i, j, 1])
-                         + IWB * np.int64(img[i, j, 2]) + 500000) // 1000000
+            o[j] = np.uint8((lr[row[j, 0]] + lg[row[j, 1]] + lb[row[j, 2]] + half) >> 20)
 
 
 @nb.njit(**_JIT)
@@ -255,27 +266,93 @@ def sum_sq_diff(a, b, scale):
 
 
 @nb.njit(**_JIT)
-def _sobel_row(g, i, bb, bx2, by2, sm, df):
-    """b, bx^2 and by^2 of row ``i`` (integer arithmetic, replicated
-    borders), separably: column sums ``sm = r0 + 2 r1 + r2`` and
-    differences ``df = r0 - r2`` first, then across the row."""
-    h, w = g.shape
-    r0 = g[max(i - 1, 0)]
-    r1 = g[i]
-    r2 = g[min(i + 1, h - 1)]
+def _sobel_row(r0, r1, r2, bb, bx2, by2, sm, df):
+    """b, bx^2 and by^2 of the row ``r1`` between ``r0`` and ``r2`` (integer
+    arithmetic), separably: column sums ``sm = r0 + 2 r1 + r2`` and
+    differences ``df = r0 - r2`` first, then across the row.  ``sm``, ``df``
+    and ``bb`` carry one replicated cell at each end (index ``j + 1`` is
+    column ``j``), so the loops have no branches and vectorise."""
+    w = r1.shape[0]
     for j in range(w):
         a = np.int32(r0[j])
         c = np.int32(r2[j])
-        sm[j] = a + 2 * np.int32(r1[j]) + c
-        df[j] = a - c
+        sm[j + 1] = a + 2 * np.int32(r1[j]) + c
+        df[j + 1] = a - c
+    sm[0], sm[w + 1], df[0], df[w + 1] = sm[1], sm[w], df[1], df[w]
     for j in range(w):
-        j0 = j - 1 if j > 0 else 0
-        j2 = j + 1 if j < w - 1 else w - 1
-        gx = sm[j0] - sm[j2]
-        gy = df[j0] + 2 * df[j] + df[j2]
-        bx2[j] = gx * gx
-        by2[j] = gy * gy
-        bb[j] = gx * gx + gy * gy
+        gx = sm[j] - sm[j + 2]
+        gy = df[j] + 2 * df[j + 1] + df[j + 2]
+        x2 = gx * gx
+        y2 = gy * gy
+        bx2[j] = x2
+        by2[j] = y2
+        bb[j + 1] = x2 + y2
+    bb[0], bb[w + 1] = bb[1], bb[w]
+
+
+@nb.njit(**_JIT)
+def _thin_row(bc, bp, bn, xc, yc, cutoff, thinning, orow):
+    """One row of edge decisions (see :func:`sobel_thin`); returns its count."""
+    w = orow.shape[0]
+    c = 0
+    if thinning:
+        for j in range(w):  # branch-free, so that it vectorises
+            b = bc[j + 1]
+            ex = (xc[j] >= yc[j]) & (b > bc[j]) & (b >= bc[j + 2])
+            ey = (yc[j] >= xc[j]) & (b > bp[j + 1]) & (b >= bn[j + 1])
+            e = (b > cutoff) & (ex | ey)
+            orow[j] = e
+            c += e
+    else:
+        for j in range(w):
+            e = bc[j + 1] > cutoff
+            orow[j] = e
+            c += e
+    return c
+
+
+@nb.njit(**_JIT)
+def _grey_row8(row, lut, out):
+    lr, lg, lb = lut[0], lut[1], lut[2]
+    half = np.int32(1 << 19)
+    for j in range(out.shape[0]):
+        out[j] = np.uint8((lr[row[j, 0]] + lg[row[j, 1]] + lb[row[j, 2]] + half) >> 20)
+
+
+@nb.njit(**_JIT)
+def _edges(g, rgb, lut, from_rgb, cutoff, thinning, out):
+    """The loop of :func:`sobel_thin` over the grey plane ``g``, or with
+    ``from_rgb`` over grey rows made on the fly from uint8 RGB ``rgb``.
+    Row k's grey levels and b live in slot ``k % 3`` of small ring buffers,
+    so no grey plane or b plane is ever written."""
+    h, w = out.shape
+    bb = np.zeros((3, w + 2), np.int32)
+    bx2 = np.zeros((3, w), np.int32)
+    by2 = np.zeros((3, w), np.int32)
+    sm = np.zeros(w + 2, np.int32)
+    df = np.zeros(w + 2, np.int32)
+    ring = np.zeros((3, w), np.uint8)
+    if from_rgb and h > 0:
+        _grey_row8(rgb[0], lut, ring[0])
+    count = 0
+    for k in range(h + 1):  # make b of row k, then decide row k - 1
+        if k < h:
+            if from_rgb:
+                if k + 1 < h:
+                    _grey_row8(rgb[k + 1], lut, ring[(k + 1) % 3])
+                r0, r1, r2 = ring[max(k - 1, 0) % 3], ring[k % 3], ring[min(k + 1, h - 1) % 3]
+            else:
+                r0, r1, r2 = g[max(k - 1, 0)], g[k], g[min(k + 1, h - 1)]
+            _sobel_row(r0, r1, r2, bb[k % 3], bx2[k % 3], by2[k % 3], sm, df)
+            if k == 0:
+                bb[2, :] = bb[0, :]  # above the first row: the first row (replicated border)
+        else:
+            bb[k % 3, :] = bb[(k - 1) % 3, :]  # below the last row: the last row
+        i = k - 1
+        if i >= 0:
+            c = i % 3
+            count += _thin_row(bb[c], bb[(i + 2) % 3], bb[(i + 1) % 3], bx2[c], by2[c], cutoff, thinning, out[i])
+    return count
 
 
 @nb.njit(**_JIT)
@@ -286,39 +363,14 @@ def sobel_thin(g, cutoff, thinning, out):
     (where ``|bx| >= |by|``: strictly above the left neighbour, at least the
     right one) or along y (likewise up and down).  Writes the edge map into
     ``out`` (uint8 0/1) and returns the count.  Integer sums are exact, so
-    ties on plateaus are real ties."""
-    h, w = g.shape
-    bb = np.zeros((3, w), np.int32)
-    bx2 = np.zeros((3, w), np.int32)
-    by2 = np.zeros((3, w), np.int32)
-    sm = np.zeros(w, np.int32)
-    df = np.zeros(w, np.int32)
-    _sobel_row(g, 0, bb[1], bx2[1], by2[1], sm, df)
-    bb[0, :] = bb[1, :]
-    count = 0
-    for i in range(h):
-        cur = (i + 1) % 3
-        prev = i % 3
-        nxt = (i + 2) % 3
-        if i + 1 < h:
-            _sobel_row(g, i + 1, bb[nxt], bx2[nxt], by2[nxt], sm, df)
-        else:
-            bb[nxt, :] = bb[cur, :]
-        bc = bb[cur]
-        bp = bb[prev]
-        bn = bb[nxt]
-        xc = bx2[cur]
-        yc = by2[cur]
-        orow = out[i]
-        for j in range(w):
-            b = bc[j]
-            e = b > cutoff
-            if e and thinning:
-                left = bc[j - 1] if j > 0 else b
-                right = bc[j + 1] if j < w - 1 else b
-                e = ((xc[j] >= yc[j]) and b > left and b >= right) or \
-                    ((yc[j] >= xc[j]) and b > bp[j] and b >= bn[j])
-            orow[j] = 1 if e else 0
-            if e:
-                count += 1
-    return count
+    ties on plateaus are real ties.  Beyond the border, b is the border's
+    own (replicated), so a border pixel is never strictly above its outer
+    neighbour."""
+    return _edges(g, np.zeros((1, 1, 3), np.uint8), np.zeros((3, 256), np.int32), False, cutoff, thinning, out)
+
+
+@nb.njit(**_JIT)
+def sobel_thin_rgb8(rgb, lut, cutoff, thinning, out):
+    """:func:`sobel_thin` of the metrics' grey levels of uint8 RGB (Y of YIQ
+    through the tables ``lut``, :data:`Y8_LUT`), without a grey plane."""
+    return _edges(np.zeros((1, 1), np.uint8), rgb, lut, True, cutoff, thinning, out)

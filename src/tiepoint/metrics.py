@@ -173,10 +173,16 @@ def sobel_edges(image: np.ndarray, threshold: float = 0.02, thinning: bool = Tru
 
 def edge_stats(image: np.ndarray, threshold: float = 0.02) -> tuple[int, float]:
     """``(edge pixel count, edge density)`` of :func:`sobel_edges`."""
-    g = grey8(image)
-    out = np.empty(g.shape, np.uint8)
-    n = int(K.sobel_thin(g, int(math.floor((threshold * _SOBEL_SCALE) ** 2)), True, out))
-    return n, n / g.size
+    cutoff = int(math.floor((threshold * _SOBEL_SCALE) ** 2))
+    c = _colour(image)
+    if c.dtype == np.uint8 and c.ndim == 3 and c.shape[2] == 3:  # grey levels made row by row
+        out = np.empty(c.shape[:2], np.uint8)
+        n = int(K.sobel_thin_rgb8(c, K.Y8_LUT, cutoff, True, out))
+    else:
+        g = grey8(image)
+        out = np.empty(g.shape, np.uint8)
+        n = int(K.sobel_thin(g, cutoff, True, out))
+    return n, n / out.size
 
 
 # ---------------------------------------------------------------- together

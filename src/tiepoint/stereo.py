@@ -389,6 +389,14 @@ def normal_map(depth: np.ndarray, K: np.ndarray, radius: int = 2) -> np.ndarray:
 
 
 @nb.njit(cache=True)
+def _mat3(m, x, y, z):
+    """``m @ (x, y, z)`` for a 3 x 3 matrix, term by term in a fixed order."""
+    return (m[0, 0] * x + m[0, 1] * y + m[0, 2] * z,
+            m[1, 0] * x + m[1, 1] * y + m[1, 2] * z,
+            m[2, 0] * x + m[2, 1] * y + m[2, 2] * z)
+
+
+@nb.njit(cache=True)
 def _consistency(depth, K, kinv, R, t, others_depth, others_K, others_kinv, others_R, others_t, max_reproj, max_rel,
                  min_count):
     """Forward-backward check of every pixel against the other depth maps."""
@@ -405,16 +413,13 @@ def _consistency(depth, K, kinv, R, t, others_depth, others_K, others_kinv, othe
             cy = (kinv[1, 1] * y + kinv[1, 2]) * z
             cz = z
             px, py, pz = cx - t[0], cy - t[1], cz - t[2]
-            wx = rt[0, 0] * px + rt[0, 1] * py + rt[0, 2] * pz
-            wy = rt[1, 0] * px + rt[1, 1] * py + rt[1, 2] * pz
-            wz = rt[2, 0] * px + rt[2, 1] * py + rt[2, 2] * pz
+            wx, wy, wz = _mat3(rt, px, py, pz)
             count = 0
             for j in range(len(others_depth)):
                 d2 = others_depth[j]
                 K2, R2, t2 = others_K[j], others_R[j], others_t[j]
-                sx = R2[0, 0] * wx + R2[0, 1] * wy + R2[0, 2] * wz + t2[0]
-                sy = R2[1, 0] * wx + R2[1, 1] * wy + R2[1, 2] * wz + t2[1]
-                sz = R2[2, 0] * wx + R2[2, 1] * wy + R2[2, 2] * wz + t2[2]
+                sx, sy, sz = _mat3(R2, wx, wy, wz)
+                sx, sy, sz = sx + t2[0], sy + t2[1], sz + t2[2]
                 if sz <= 0:
                     continue
                 u = K2[0, 0] * sx / sz + K2[0, 1] * sy / sz + K2[0, 2]
@@ -430,12 +435,9 @@ def _consistency(depth, K, kinv, R, t, others_depth, others_K, others_kinv, othe
                 qx = (k2inv[0, 0] * iu + k2inv[0, 1] * iv + k2inv[0, 2]) * z2 - t2[0]
                 qy = (k2inv[1, 1] * iv + k2inv[1, 2]) * z2 - t2[1]
                 qz = z2 - t2[2]
-                ex = R2[0, 0] * qx + R2[1, 0] * qy + R2[2, 0] * qz
-                ey = R2[0, 1] * qx + R2[1, 1] * qy + R2[2, 1] * qz
-                ez = R2[0, 2] * qx + R2[1, 2] * qy + R2[2, 2] * qz
-                rx = R[0, 0] * ex + R[0, 1] * ey + R[0, 2] * ez + t[0]
-                ry = R[1, 0] * ex + R[1, 1] * ey + R[1, 2] * ez + t[1]
-                rz = R[2, 0] * ex + R[2, 1] * ey + R[2, 2] * ez + t[2]
+                ex, ey, ez = _mat3(R2.T, qx, qy, qz)
+                rx, ry, rz = _mat3(R, ex, ey, ez)
+                rx, ry, rz = rx + t[0], ry + t[1], rz + t[2]
                 if rz <= 0:
                     continue
                 u2 = K[0, 0] * rx / rz + K[0, 1] * ry / rz + K[0, 2]

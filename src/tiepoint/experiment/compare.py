@@ -441,7 +441,7 @@ class Experiment:
                        "overhead_fraction": own / busy if busy else 0.0,
                        "other_fraction": max(own - enhance, 0.0) / busy if busy else 0.0},
         }
-        if colmap == 0.0 and dense == 0.0:  # nothing was computed this time: keep the timing of the run that did it
+        if colmap == 0.0 and dense == 0.0 and geo == 0.0:  # nothing computed now: keep the timing of the run that did it
             try:
                 before = json.loads(self.ws.results.read_text())["timing"]
                 if before.get("colmap_seconds", 0) > 0:

@@ -229,8 +229,12 @@ def dense_figure(doc: dict[str, Any]) -> bytes | None:
 
     clouds = []
     for v in doc["variants"]:
+        if "dense_points" not in v:
+            continue
         ply = (v.get("paths") or {}).get("dense_cloud")
         if not ply or not Path(ply).exists():
+            clouds.append((f"{v['name']}: no model" if not v.get("registered") else f"{v['name']}: no cloud",
+                           np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3))))
             continue
         xyz, rgb = load_points(Path(ply), colours=True)
         cams = np.zeros((0, 3))
@@ -239,7 +243,7 @@ def dense_figure(doc: dict[str, Any]) -> bytes | None:
             rec = pycolmap.Reconstruction(Path(models[0]) / "0")
             cams = np.array([rec.image(i).projection_center() for i in rec.reg_image_ids()]).reshape(-1, 3)
         clouds.append((f"{v['name']}: {len(xyz):,} points", xyz, rgb, cams))
-    return plots.cloud_tops(clouds) if clouds else None
+    return plots.cloud_tops(clouds) if any(len(c[1]) for c in clouds) else None
 
 
 def _accuracy(doc: dict[str, Any]) -> str:
