@@ -67,6 +67,7 @@ EXAMPLES = {
     "demo": """examples:
   tiepoint demo                  # renders a survey and runs the experiment in ./tiepoint-demo
   tiepoint demo /tmp/demo --images 12
+  tiepoint demo --dense          # with dense clouds, meshes and DSMs from the dense clouds
 """,
 }
 
@@ -521,9 +522,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
     spec = SurveySpec(cols=cols, rows=rows, seed=args.seed)
     print(f"Rendering a synthetic survey of {cols * rows} images into {root / 'survey'} ...", file=sys.stderr)
     survey = make_survey(root / "survey", spec)
+    dense = None
+    if args.dense:
+        from .sfm.dense import DenseOptions
+
+        dense = DenseOptions(poisson_depth=9)  # the renders are 640 x 480: depth 9 resolves their cells
     opts = ExperimentOptions(methods=["clahe", "proposed"], reference_images=survey.bright,
                              reference_model=survey.truth, gcp=survey.root / "gcp_list.txt", jobs=args.jobs,
-                             sfm=SfmOptions(seed=args.seed))
+                             dense=dense, sfm=SfmOptions(seed=args.seed))
     Experiment(survey.dark, root / "experiment", opts).run(command=" ".join(["tiepoint"] + sys.argv[1:]))
     from .report.html import build_report
 
@@ -682,6 +688,8 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--images", type=int, default=20, help="about how many images to render (default %(default)s)")
     dm.add_argument("--seed", type=int, default=0)
     dm.add_argument("--jobs", type=int, default=0, help="variants at once (default: one per core)")
+    dm.add_argument("--dense", action="store_true",
+                    help="also dense clouds and Poisson meshes for every variant (DSMs from the dense clouds)")
     dm.add_argument("--verbose", action="store_true")
     dm.set_defaults(func=cmd_demo)
     return p

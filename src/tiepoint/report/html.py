@@ -215,7 +215,8 @@ def _clouds(vs: list[dict[str, Any]]) -> str:
         pts = list(rec.points3D.values())
         xyz = np.array([p.xyz for p in pts]) if pts else np.zeros((0, 3))
         rgb = np.array([p.color for p in pts], float) if pts else np.zeros((0, 3))
-        cams = np.array([rec.image(i).projection_center() for i in rec.reg_image_ids()])
+        ids = sorted(rec.reg_image_ids(), key=lambda i: rec.image(i).name)
+        cams = np.array([rec.image(i).projection_center() for i in ids])
         out.append(f"<figure>{_img(plots.cloud_views(xyz, rgb, cams, v['name']), 'image/png', v['name'])}"
                    f"<figcaption>{_esc(v['name'])}: {len(pts):,} points, {len(cams)} cameras</figcaption></figure>")
     out.append("</div>")
@@ -241,7 +242,8 @@ def dense_figure(doc: dict[str, Any]) -> bytes | None:
         models = v["paths"].get("models") or []
         if models and (Path(models[0]) / "0" / "images.bin").exists():
             rec = pycolmap.Reconstruction(Path(models[0]) / "0")
-            cams = np.array([rec.image(i).projection_center() for i in rec.reg_image_ids()]).reshape(-1, 3)
+            ids = sorted(rec.reg_image_ids(), key=lambda i: rec.image(i).name)  # the same order in every variant
+            cams = np.array([rec.image(i).projection_center() for i in ids]).reshape(-1, 3)
         clouds.append((f"{v['name']}: {len(xyz):,} points", xyz, rgb, cams))
     return plots.cloud_tops(clouds) if any(len(c[1]) for c in clouds) else None
 

@@ -68,7 +68,8 @@ def histograms(original: np.ndarray, enhanced: np.ndarray) -> bytes:
 
 def _principal_frame(xyz: np.ndarray, centres: np.ndarray, max_points: int, rgb: np.ndarray):
     """A cloud in its principal axes (the smallest variance "up", cameras
-    above the ground, right-handed so a top view is not mirrored), robust to
+    above the ground, the first camera of ``centres`` on the left,
+    right-handed so a top view is not mirrored), robust to
     strays (the farthest 1 % from the median dropped) and subsampled to
     ``max_points`` with a fixed seed."""
     med = np.median(xyz, 0)
@@ -82,6 +83,8 @@ def _principal_frame(xyz: np.ndarray, centres: np.ndarray, max_points: int, rgb:
     _, _, vt = np.linalg.svd(np.vstack([xyz, centres]) - centre, full_matrices=False)
     if len(centres) and ((centres - centre) @ vt[2]).mean() < 0:
         vt[2] = -vt[2]
+    if len(centres) and (centres[0] - centre) @ vt[0] > 0:
+        vt[0] = -vt[0]  # the first camera on the left: variants of one block face the same way
     vt[1] = np.cross(vt[2], vt[0])
     c = (centres - centre) @ vt.T if len(centres) else np.zeros((0, 3))
     return (xyz - centre) @ vt.T, rgb, c
