@@ -397,6 +397,18 @@ def _mat3(m, x, y, z):
 
 
 @nb.njit(cache=True)
+def _backproject(kinv, x, y, z):
+    """Camera coordinates of pixel (x, y) at depth z (``kinv`` upper triangular)."""
+    return (kinv[0, 0] * x + kinv[0, 1] * y + kinv[0, 2]) * z, (kinv[1, 1] * y + kinv[1, 2]) * z, z
+
+
+@nb.njit(cache=True)
+def _project(k, x, y, z):
+    """Pixel of camera point (x, y, z) (``k`` upper triangular)."""
+    return k[0, 0] * x / z + k[0, 1] * y / z + k[0, 2], k[1, 1] * y / z + k[1, 2]
+
+
+@nb.njit(cache=True)
 def _consistency(depth, K, kinv, R, t, others_depth, others_K, others_kinv, others_R, others_t, max_reproj, max_rel,
                  min_count):
     """Forward-backward check of every pixel against the other depth maps."""
@@ -409,9 +421,7 @@ def _consistency(depth, K, kinv, R, t, others_depth, others_K, others_kinv, othe
             if z <= 0:
                 continue
             # reference camera -> world
-            cx = (kinv[0, 0] * x + kinv[0, 1] * y + kinv[0, 2]) * z
-            cy = (kinv[1, 1] * y + kinv[1, 2]) * z
-            cz = z
+            cx, cy, cz = _backproject(kinv, x, y, z)
             px, py, pz = cx - t[0], cy - t[1], cz - t[2]
             wx, wy, wz = _mat3(rt, px, py, pz)
             count = 0
@@ -422,8 +432,7 @@ def _consistency(depth, K, kinv, R, t, others_depth, others_K, others_kinv, othe
                 sx, sy, sz = sx + t2[0], sy + t2[1], sz + t2[2]
                 if sz <= 0:
                     continue
-                u = K2[0, 0] * sx / sz + K2[0, 1] * sy / sz + K2[0, 2]
-                v = K2[1, 1] * sy / sz + K2[1, 2]
+                u, v = _project(K2, sx, sy, sz)
                 iu, iv = int(round(u)), int(round(v))
                 if iu < 0 or iv < 0 or iu >= d2.shape[1] or iv >= d2.shape[0]:
                     continue
@@ -432,16 +441,14 @@ def _consistency(depth, K, kinv, R, t, others_depth, others_K, others_kinv, othe
                     continue
                 # back from the other view with its own depth
                 k2inv = others_kinv[j]
-                qx = (k2inv[0, 0] * iu + k2inv[0, 1] * iv + k2inv[0, 2]) * z2 - t2[0]
-                qy = (k2inv[1, 1] * iv + k2inv[1, 2]) * z2 - t2[1]
-                qz = z2 - t2[2]
+                qx, qy, qz = _backproject(k2inv, iu, iv, z2)
+                qx, qy, qz = qx - t2[0], qy - t2[1], qz - t2[2]
                 ex, ey, ez = _mat3(R2.T, qx, qy, qz)
                 rx, ry, rz = _mat3(R, ex, ey, ez)
                 rx, ry, rz = rx + t[0], ry + t[1], rz + t[2]
                 if rz <= 0:
                     continue
-                u2 = K[0, 0] * rx / rz + K[0, 1] * ry / rz + K[0, 2]
-                v2 = K[1, 1] * ry / rz + K[1, 2]
+                u2, v2 = _project(K, rx, ry, rz)
                 if (u2 - x) ** 2 + (v2 - y) ** 2 <= max_reproj ** 2 and abs(rz - z) <= max_rel * z:
                     count += 1
             if count >= min_count:
