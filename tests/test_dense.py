@@ -12,8 +12,8 @@ import pytest
 
 from tiepoint import stereo
 from tiepoint.experiment.synthetic import surface_coverage, surface_distance
-from tiepoint.io.colmap_arrays import ply_counts, read_colmap_array, write_colmap_array
-from tiepoint.sfm.dense import DenseOptions, dense_reconstruct, load_points, select_sources
+from tiepoint.io.colmap_arrays import load_points, ply_counts, read_colmap_array, write_colmap_array
+from tiepoint.sfm.dense import DenseOptions, dense_reconstruct, select_sources
 
 pycolmap.logging.minloglevel = 2
 

@@ -29,8 +29,8 @@ from typing import Any, Callable, Iterable
 import numpy as np
 
 from . import __version__
-from .io.images import (DEFAULT_MAX_PIXELS, ImageError, encode_like, list_images, metadata_blocks, output_name, read_image,
-                        write_atomic)
+from .io.images import (DEFAULT_MAX_PIXELS, ImageError, encode_like, list_images, metadata_blocks, output_name,
+                        read_image, tiff_ifd0, write_atomic)
 
 STATE_DIR = ".tiepoint"
 
@@ -156,10 +156,7 @@ def _raw_camera(image, seen: dict[str, Any]) -> dict[str, Any]:
     camera key, its focal length as a prior when its EXIF has one, and the
     developed size; the GPS is what the output carries, already checked
     byte for byte against the RAW's by the metadata check."""
-    from PIL import Image
-
-    exif = Image.Exif()
-    exif.load(image.raw)
+    exif = tiff_ifd0(image.raw)
     sub = exif.get_ifd(0x8769)
     want = dict(seen)
     h, w = image.pixels.shape[:2]

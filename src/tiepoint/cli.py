@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from . import __version__
-from .sfm.workspace import strict_json
+from .sfm.workspace import Workspace, strict_json
 
 EXAMPLES = {
     "enhance": """examples:
@@ -459,23 +459,17 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_dense(args: argparse.Namespace) -> int:
-    import json as _json
-
-    from .experiment.compare import Experiment, ExperimentError, ExperimentOptions
+    from .experiment.compare import Experiment, ExperimentError
     from .sfm.dense import DenseError, dense_reconstruct
 
     _quiet_colmap(args.verbose)
     target = Path(args.workspace)
     try:
         dopts = _dense_options(args, jobs=args.jobs or 1)
-        if (target / "experiment.json").is_file():
-            exp = _json.loads((target / "experiment.json").read_text())
-            opts = ExperimentOptions.fromdict(exp["options"])
-            opts.dense = dopts
-            if args.jobs:
-                opts.jobs = 1  # the images of one variant in parallel instead
-            Experiment(exp["images"], target, opts).run(command=exp.get("command", "") + " ; " +
-                                                         " ".join(["tiepoint"] + sys.argv[1:]))
+        if Workspace(target).experiment.is_file():
+            changes = {"dense": dopts, **({"jobs": 1} if args.jobs else {})}  # --jobs: one variant's images at once
+            exp, command = Experiment.reopen(target, **changes)
+            exp.run(command=command + " ; " + " ".join(["tiepoint"] + sys.argv[1:]))
             print(Path(target, "tables.md").read_text())
             if not args.no_report:
                 from .report.html import build_report
@@ -492,7 +486,7 @@ def cmd_dense(args: argparse.Namespace) -> int:
         print(f"tiepoint: {e}", file=sys.stderr)
         return 2
     if args.json:
-        print(_json.dumps(strict_json(res), indent=2))
+        print(json.dumps(strict_json(res), indent=2))
     else:
         print(f"{res['dense_points']} dense points from {res['dense_images']} images; mesh {res['mesh_vertices']} "
               f"vertices, {res['mesh_faces']} faces; {res['dense_seconds']:.1f} s\ncloud: {res['paths']['cloud']}"

@@ -156,34 +156,36 @@ def colour_stats(img, scale):
 
 
 @nb.njit(**_JIT)
+def _add_colour8(r, g, b, hist, sums):
+    """One uint8 pixel into the grey histogram (Y = (298936 R + 587043 G +
+    114021 B) / 10^6 rounded half up) and the colourfulness sums
+    ``rg, rg^2, 2 yb, (2 yb)^2`` (int64, exact)."""
+    hist[(IWR * r + IWG * g + IWB * b + 500000) // 1000000] += 1
+    rg = r - g
+    yb2 = r + g - 2 * b
+    sums[0] += rg
+    sums[1] += rg * rg
+    sums[2] += yb2
+    sums[3] += yb2 * yb2
+
+
+@nb.njit(**_JIT)
 def colour_stats8(img):
-    """:func:`colour_stats` for uint8 RGB in exact integer arithmetic
-    (Y = (298936 R + 587043 G + 114021 B) / 10^6 rounded half up; 2 yb)."""
+    """:func:`colour_stats` for uint8 RGB in exact integer arithmetic."""
     h, w, _ = img.shape
     hist = np.zeros(256, np.int64)
-    s_rg = 0
-    s_rg2 = 0
-    s_yb = 0
-    s_yb2 = 0
+    s = np.zeros(4, np.int64)
     for i in range(h):
         for j in range(w):
-            r = np.int64(img[i, j, 0])
-            g = np.int64(img[i, j, 1])
-            b = np.int64(img[i, j, 2])
-            hist[(IWR * r + IWG * g + IWB * b + 500000) // 1000000] += 1
-            rg = r - g
-            yb2 = r + g - 2 * b
-            s_rg += rg
-            s_rg2 += rg * rg
-            s_yb += yb2
-            s_yb2 += yb2 * yb2
-    return hist, float(s_rg), float(s_rg2), 0.5 * s_yb, 0.25 * s_yb2
+            _add_colour8(np.int64(img[i, j, 0]), np.int64(img[i, j, 1]), np.int64(img[i, j, 2]), hist, s)
+    return hist, float(s[0]), float(s[1]), 0.5 * s[2], 0.25 * s[3]
 
 
 @nb.njit(**_JIT)
 def pair_stats8(a, b):
-    """:func:`colour_stats8` of two same-shape uint8 RGB images and the
-    exact sum of their squared differences, in one pass over both."""
+    """:func:`colour_stats8` of two same-shape uint8 RGB images (histogram
+    and the sums of :func:`_add_colour8` each) and the exact sum of their
+    squared differences, in one pass over both."""
     h, w, _ = a.shape
     ha = np.zeros(256, np.int64)
     hb = np.zeros(256, np.int64)
@@ -192,26 +194,10 @@ def pair_stats8(a, b):
     ssd = 0
     for i in range(h):
         for j in range(w):
-            r = np.int64(a[i, j, 0])
-            g = np.int64(a[i, j, 1])
-            bb = np.int64(a[i, j, 2])
-            r2 = np.int64(b[i, j, 0])
-            g2 = np.int64(b[i, j, 1])
-            b2 = np.int64(b[i, j, 2])
-            ha[(IWR * r + IWG * g + IWB * bb + 500000) // 1000000] += 1
-            hb[(IWR * r2 + IWG * g2 + IWB * b2 + 500000) // 1000000] += 1
-            rg = r - g
-            yb = r + g - 2 * bb
-            sa[0] += rg
-            sa[1] += rg * rg
-            sa[2] += yb
-            sa[3] += yb * yb
-            rg = r2 - g2
-            yb = r2 + g2 - 2 * b2
-            sb[0] += rg
-            sb[1] += rg * rg
-            sb[2] += yb
-            sb[3] += yb * yb
+            r, g, bb = np.int64(a[i, j, 0]), np.int64(a[i, j, 1]), np.int64(a[i, j, 2])
+            r2, g2, b2 = np.int64(b[i, j, 0]), np.int64(b[i, j, 1]), np.int64(b[i, j, 2])
+            _add_colour8(r, g, bb, ha, sa)
+            _add_colour8(r2, g2, b2, hb, sb)
             d0, d1, d2 = r - r2, g - g2, bb - b2
             ssd += d0 * d0 + d1 * d1 + d2 * d2
     return ha, sa, hb, sb, ssd
@@ -230,17 +216,20 @@ def sum_sq_diff8(a, b):
 
 
 @nb.njit(**_JIT)
+def _grey_row8(row, lut, out):
+    """One row of :func:`grey_plane8`."""
+    lr, lg, lb = lut[0], lut[1], lut[2]
+    half = np.int32(1 << 19)
+    for j in range(out.shape[0]):
+        out[j] = np.uint8((lr[row[j, 0]] + lg[row[j, 1]] + lb[row[j, 2]] + half) >> 20)
+
+
+@nb.njit(**_JIT)
 def grey_plane8(img, lut, out):
     """Y of YIQ of uint8 RGB, rounded half up, through the tables ``lut``
     (:data:`Y8_LUT`)."""
-    h, w, _ = img.shape
-    lr, lg, lb = lut[0], lut[1], lut[2]
-    half = np.int32(1 << 19)
-    for i in range(h):
-        row = img[i]
-        o = out[i]
-        for j in range(w):
-            o[j] = np.uint8((lr[row[j, 0]] + lg[row[j, 1]] + lb[row[j, 2]] + half) >> 20)
+    for i in range(img.shape[0]):
+        _grey_row8(img[i], lut, out[i])
 
 
 @nb.njit(**_JIT)
@@ -309,14 +298,6 @@ def _thin_row(bc, bp, bn, xc, yc, cutoff, thinning, orow):
             orow[j] = e
             c += e
     return c
-
-
-@nb.njit(**_JIT)
-def _grey_row8(row, lut, out):
-    lr, lg, lb = lut[0], lut[1], lut[2]
-    half = np.int32(1 << 19)
-    for j in range(out.shape[0]):
-        out[j] = np.uint8((lr[row[j, 0]] + lg[row[j, 1]] + lb[row[j, 2]] + half) >> 20)
 
 
 @nb.njit(**_JIT)

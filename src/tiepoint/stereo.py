@@ -255,6 +255,19 @@ def _parabola(c0: np.ndarray, c1: np.ndarray, c2: np.ndarray) -> np.ndarray:
     return np.clip(off, -0.5, 0.5)
 
 
+def _winner(vol: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per pixel, the index of the lowest cost along axis 0, its sub-step
+    offset (a parabola through it and its neighbours; 0 at either end) and
+    the cost itself."""
+    n = len(vol)
+    best = np.argmin(vol, axis=0)
+    c1 = np.take_along_axis(vol, best[None], 0)[0]
+    c0 = np.take_along_axis(vol, np.maximum(best - 1, 0)[None], 0)[0]
+    c2 = np.take_along_axis(vol, np.minimum(best + 1, n - 1)[None], 0)[0]
+    inner = (best > 0) & (best < n - 1)
+    return best, np.where(inner, _parabola(c0, c1, c2), 0.0), c1
+
+
 def _sweep(ref: View, srcs: list[View], inv_depths: np.ndarray, opts: StereoOptions):
     rr = _Reference(ref.image, opts.window_radius)
     h, w = ref.image.shape
@@ -269,14 +282,9 @@ def _sweep(ref: View, srcs: list[View], inv_depths: np.ndarray, opts: StereoOpti
             valid = _window_inside(hm, opts.window_radius, s.image.shape[1], s.image.shape[0], centre)
             costs[i] = _source_cost(rr, warped, valid=valid)
         vol[k] = _aggregate(costs)
-    best = np.argmin(vol, axis=0)
-    c1 = np.take_along_axis(vol, best[None], 0)[0]
-    c0 = np.take_along_axis(vol, np.maximum(best - 1, 0)[None], 0)[0]
-    c2 = np.take_along_axis(vol, np.minimum(best + 1, len(inv_depths) - 1)[None], 0)[0]
-    inner = (best > 0) & (best < len(inv_depths) - 1)
-    off = np.where(inner, _parabola(c0, c1, c2), 0.0)
+    best, off, c1 = _winner(vol)
     step = inv_depths[1] - inv_depths[0]
-    return (inv_depths[best] + off * step).astype(np.float32), c1, float(step)
+    return (inv_depths[best] + off * step).astype(np.float32), c1, rr.std, float(step)
 
 
 def _pixel_rays(K: np.ndarray, w: int, h: int) -> np.ndarray:
@@ -319,12 +327,7 @@ def _refine(ref: View, srcs: list[View], inv_depth: np.ndarray, step: float, opt
             inside = ((mx >= 0) & (my >= 0) & (mx <= sw - 1) & (my <= sh - 1)).astype(np.float32)
             costs[i] = _source_cost(rr, warped, inside)
         vol[k] = _aggregate(costs)
-    best = np.argmin(vol, axis=0)
-    c1 = np.take_along_axis(vol, best[None], 0)[0]
-    c0 = np.take_along_axis(vol, np.maximum(best - 1, 0)[None], 0)[0]
-    c2 = np.take_along_axis(vol, np.minimum(best + 1, n - 1)[None], 0)[0]
-    inner = (best > 0) & (best < n - 1)
-    off = np.where(inner, _parabola(c0, c1, c2), 0.0)
+    best, off, c1 = _winner(vol)
     q = inv_depth + (offsets[best] + off) * step
     return np.maximum(q, 1e-6).astype(np.float32), c1, rr.std
 
@@ -341,17 +344,16 @@ def depth_map(ref: View, srcs: list[View], depth_min: float, depth_max: float,
     h, w = ref.image.shape
     levels = max(0, int(math.ceil(math.log2(max(w, h) / opts.coarse_size)))) if max(w, h) > opts.coarse_size else 0
     sizes = [(max(8, round(w / 2 ** lv)), max(8, round(h / 2 ** lv))) for lv in range(levels, -1, -1)]
-    cw, ch = sizes[0]
-    cref = ref.scaled(cw, ch)
-    csrcs = [s.scaled(max(8, round(s.image.shape[1] * cw / w)), max(8, round(s.image.shape[0] * ch / h)))
-             for s in srcs]
+
+    def level(lw: int, lh: int) -> tuple[View, list[View]]:  # the views at one pyramid level
+        return ref.scaled(lw, lh), [s.scaled(max(8, round(s.image.shape[1] * lw / w)),
+                                             max(8, round(s.image.shape[0] * lh / h))) for s in srcs]
+
+    cref, csrcs = level(*sizes[0])
     planes = _sweep_planes(cref, csrcs, depth_min, depth_max, opts)
-    inv, cost, step = _sweep(cref, csrcs, planes, opts)
-    std = _Reference(cref.image, opts.window_radius).std
+    inv, cost, std, step = _sweep(cref, csrcs, planes, opts)
     for lw, lh in sizes[1:]:
-        lref = ref.scaled(lw, lh)
-        lsrcs = [s.scaled(max(8, round(s.image.shape[1] * lw / w)), max(8, round(s.image.shape[0] * lh / h)))
-                 for s in srcs]
+        lref, lsrcs = level(lw, lh)
         inv = cv2.resize(inv, (lw, lh), interpolation=cv2.INTER_NEAREST)
         step *= 0.5
         inv, cost, std = _refine(lref, lsrcs, inv, step, opts)

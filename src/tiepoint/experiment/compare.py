@@ -28,7 +28,7 @@ import shutil
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -36,11 +36,12 @@ import numpy as np
 import pycolmap
 
 from .. import __version__
+from ..io.colmap_arrays import load_points
 from ..io.images import RAW_SUFFIXES, ImageError, list_images, read_image, write_atomic, write_like
 from ..methods import METHODS, resolve, run
 from ..metrics import metrics
 from ..sfm import reconstruct as R
-from ..sfm.dense import DenseError, DenseOptions, dense_reconstruct, load_points
+from ..sfm.dense import DenseError, DenseOptions, dense_reconstruct
 from ..sfm.workspace import Variant, Workspace, fingerprint, write_json
 from .results import tables_markdown
 
@@ -139,7 +140,33 @@ def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
+def _refuse_raw(folder: Path, names: list[str]) -> None:
+    raw = [n for n in names if Path(n).suffix.lower() in RAW_SUFFIXES]
+    if raw:
+        raise ExperimentError(
+            f"{folder}: {len(raw)} camera RAW file(s) ({raw[0]} ...), which COLMAP cannot read; "
+            f"develop them to 16-bit TIFF first (tiepoint enhance {folder} TIFF_DIR --method \"gamma g=1\") "
+            f"and compare the TIFFs")
+
+
+def _no_dense(why: str) -> dict[str, Any]:
+    return {"error": why, "dense_points": 0, "mesh_vertices": 0, "mesh_faces": 0, "dense_seconds": 0.0}
+
+
 class Experiment:
+    @classmethod
+    def reopen(cls, workspace: str | Path, log: Callable[[str], None] = _log,
+               **changes: Any) -> tuple["Experiment", str]:
+        """The experiment a workspace holds, from its ``experiment.json``
+        (images, options with ``changes`` applied, and the command line that
+        made it)."""
+        ws = Workspace(workspace)
+        if not ws.experiment.is_file():
+            raise ExperimentError(f"{workspace}: not an experiment workspace (no experiment.json)")
+        doc = json.loads(ws.experiment.read_text())
+        opts = replace(ExperimentOptions.fromdict(doc["options"]), **changes)
+        return cls(doc["images"], workspace, opts, log), doc.get("command", "")
+
     def __init__(self, images: str | Path, workspace: str | Path, opts: ExperimentOptions,
                  log: Callable[[str], None] = _log):
         self.images = Path(images)
@@ -149,14 +176,9 @@ class Experiment:
         if not self.images.is_dir():
             raise ExperimentError(f"{self.images}: not a folder of images")
         self.names = [str(p.relative_to(self.images)) for p in list_images(self.images)]
-        for folder in (self.images, opts.reference_images):
-            raw = [p.name for p in list_images(folder)] if folder and Path(folder).is_dir() else []
-            raw = [n for n in raw if Path(n).suffix.lower() in RAW_SUFFIXES]
-            if raw:
-                raise ExperimentError(
-                    f"{folder}: {len(raw)} camera RAW file(s) ({raw[0]} ...), which COLMAP cannot read; "
-                    f"develop them to 16-bit TIFF first (tiepoint enhance {folder} TIFF_DIR --method \"gamma g=1\") "
-                    f"and compare the TIFFs")
+        _refuse_raw(self.images, self.names)
+        if opts.reference_images and Path(opts.reference_images).is_dir():
+            _refuse_raw(opts.reference_images, [p.name for p in list_images(opts.reference_images)])
         if len(self.names) < 2:
             raise ExperimentError(f"{self.images}: needs at least two images, found {len(self.names)}")
         self.gcp = None
@@ -264,8 +286,7 @@ class Experiment:
         points have them."""
         dopts = self.opts.dense
         if not models:
-            return {"error": "no model to densify", "dense_points": 0, "mesh_vertices": 0, "mesh_faces": 0,
-                    "dense_seconds": 0.0}
+            return _no_dense("no model to densify")
         colours = self.images if spec.kind == "enhanced" and self.opts.colours == "original" else image_dir
         key = fingerprint(["dense", DENSE_VERSION, pycolmap.__version__, map_key, dopts.todict(), str(colours)])
         rec = v.done(f"dense-{seed}", key)
@@ -276,7 +297,7 @@ class Experiment:
             res = dense_reconstruct(v.sparse(seed) / "0", image_dir, colours, out, dopts,
                                     log=lambda m: self.log(f"  {spec.name}:{m}"))
         except DenseError as e:
-            return {"error": str(e), "dense_points": 0, "mesh_vertices": 0, "mesh_faces": 0, "dense_seconds": 0.0}
+            return _no_dense(str(e))
         v.record(f"dense-{seed}", key, seconds=res["dense_seconds"], result=res)
         self.log(f"  {spec.name}: dense {res['dense_points']} points, mesh {res['mesh_vertices']} vertices, "
                  f"{res['dense_seconds']:.1f} s")

@@ -131,11 +131,12 @@ def orthophoto(rec: pycolmap.Reconstruction, image_dir: Path, dsm: np.ndarray, g
     best_uv = np.zeros((h, w, 2), np.float32)
     images = [rec.image(i) for i in sorted(rec.reg_image_ids())]
     relief = float(pz2.max() - pz2.min())
+    ground = float(np.median(pz2))
     for k, im in enumerate(images):
         m = np.asarray(im.cam_from_world().matrix(), float)
         cam = rec.camera(im.camera_id)
         c = np.asarray(im.projection_center(), float) - origin
-        win = _footprint_window(m, cam, c, float(np.median(pz2)), relief, xs - origin[0], ys - origin[1])
+        win = _footprint_window(m, cam, c, ground, relief, xs - origin[0], ys - origin[1])
         if win is None:
             continue
         r0, r1, c0, c1 = win
@@ -151,16 +152,11 @@ def orthophoto(rec: pycolmap.Reconstruction, image_dir: Path, dsm: np.ndarray, g
         inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height - 1)
         rx, ry, rz = c[0] - px, c[1] - py, c[2] - pz
         cos = rz / np.maximum(np.sqrt(rx * rx + ry * ry + rz * rz), 1e-12)
-        bc = best_cos[r0:r1, c0:c1].reshape(-1)
-        better = inside & (cos > bc)
-        bc[better] = cos[better]
-        best_cos[r0:r1, c0:c1] = bc.reshape(r1 - r0, c1 - c0)
-        bi = best_img[r0:r1, c0:c1].reshape(-1)
-        bi[better] = k
-        best_img[r0:r1, c0:c1] = bi.reshape(r1 - r0, c1 - c0)
-        bu = best_uv[r0:r1, c0:c1].reshape(-1, 2)
-        bu[better] = uv[better]
-        best_uv[r0:r1, c0:c1] = bu.reshape(r1 - r0, c1 - c0, 2)
+        better = inside & (cos > best_cos[r0:r1, c0:c1].ravel())
+        sel = better.reshape(r1 - r0, c1 - c0)  # the same cells in the window (views: written in place)
+        best_cos[r0:r1, c0:c1][sel] = cos[better]
+        best_img[r0:r1, c0:c1][sel] = k
+        best_uv[r0:r1, c0:c1][sel] = uv[better]
     best_img = best_img.reshape(-1)
     best_uv = best_uv.reshape(-1, 2)
     out = np.zeros((n, 4), np.uint8)

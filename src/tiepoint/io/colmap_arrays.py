@@ -1,4 +1,4 @@
-"""COLMAP's dense array files and PLY headers.
+"""COLMAP's dense array files, PLY headers and fused PLY clouds.
 
 Depth and normal maps (``stereo/depth_maps/NAME.TYPE.bin``,
 ``stereo/normal_maps/NAME.TYPE.bin``) are COLMAP's ``Mat<float>``: an ASCII
@@ -53,3 +53,35 @@ def ply_counts(path: str | os.PathLike) -> dict[str, int]:
     if end < 0:
         raise ValueError(f"{path}: PLY header not terminated in its first 4 KiB")
     return {m.group(1).decode(): int(m.group(2)) for m in re.finditer(rb"element (\w+) (\d+)", head[:end])}
+
+
+def load_points(ply: str | os.PathLike, colours: bool = False):
+    """The xyz columns of a fused PLY (binary little-endian, as COLMAP
+    writes it), N x 3 float64; with ``colours``, also its red, green and
+    blue columns (N x 3 uint8, zeros where the file has none)."""
+    data = Path(ply).read_bytes()
+    end = data.find(b"end_header\n")
+    if not data.startswith(b"ply") or end < 0:
+        raise ValueError(f"{ply}: not a PLY file")
+    head = data[:end].decode("ascii", "replace").splitlines()
+    if "format binary_little_endian 1.0" not in head:
+        raise ValueError(f"{ply}: only binary little-endian PLY is read")
+    sizes = {"float": "f4", "double": "f8", "uchar": "u1", "uint8": "u1", "int": "i4", "uint": "u4",
+             "float32": "f4", "float64": "f8", "short": "i2", "ushort": "u2", "char": "i1"}
+    fields, n, in_vertex = [], 0, False
+    for line in head:
+        parts = line.split()
+        if parts[:1] == ["element"]:
+            in_vertex = parts[1] == "vertex"
+            if in_vertex:
+                n = int(parts[2])
+        elif parts[:1] == ["property"] and in_vertex:
+            fields.append((parts[2], "<" + sizes[parts[1]]))
+    arr = np.frombuffer(data, dtype=np.dtype(fields), count=n, offset=end + len(b"end_header\n"))
+    xyz = np.stack([arr["x"], arr["y"], arr["z"]], axis=1).astype(np.float64)
+    if not colours:
+        return xyz
+    names = arr.dtype.names
+    rgb = (np.stack([arr[c] for c in ("red", "green", "blue")], axis=1).astype(np.uint8)
+           if all(c in names for c in ("red", "green", "blue")) else np.zeros((n, 3), np.uint8))
+    return xyz, rgb

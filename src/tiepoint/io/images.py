@@ -100,8 +100,9 @@ def read_image(path: str | os.PathLike, max_pixels: int = DEFAULT_MAX_PIXELS) ->
         raise _fail(path, f"unsupported format {fmt}")
     if width * height > max_pixels:
         raise _fail(path, f"{width}x{height} = {width * height} pixels is over the limit of {max_pixels}")
-    arr = _decode_tiff(raw) if fmt == "TIFF" else None
-    if arr is None:
+    arr = _decode_tiff(raw) if fmt == "TIFF" else None  # already RGB(A)
+    bgr = arr is None
+    if bgr:
         arr = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
     if arr is None:
         raise _fail(path, f"{fmt} data could not be decoded (truncated or corrupt)")
@@ -109,18 +110,17 @@ def read_image(path: str | os.PathLike, max_pixels: int = DEFAULT_MAX_PIXELS) ->
         raise _fail(path, "truncated JPEG (no end-of-image marker)")
     if arr.shape[0] != height or arr.shape[1] != width:
         raise _fail(path, f"decoded size {arr.shape[1]}x{arr.shape[0]} differs from the header's {width}x{height}")
-    if arr.ndim == 3:
-        code = {3: cv2.COLOR_BGR2RGB, 4: cv2.COLOR_BGRA2RGBA}[arr.shape[2]]
-        arr = cv2.cvtColor(arr, code)
+    if bgr and arr.ndim == 3:
+        arr = cv2.cvtColor(arr, {3: cv2.COLOR_BGR2RGB, 4: cv2.COLOR_BGRA2RGBA}[arr.shape[2]])
     if arr.dtype not in (np.uint8, np.uint16):
         raise _fail(path, f"unsupported sample type {arr.dtype}")
     return SourceImage(path, arr, "JPEG" if fmt == "MPO" else fmt, raw)
 
 
 def _decode_tiff(raw: bytes) -> np.ndarray | None:
-    """The first page of a TIFF in its stored layout, BGR(A) like OpenCV
-    (whose TIFF decoder applies the orientation tag even when told not to),
-    or None for a layout this does not handle (OpenCV then tries)."""
+    """The first page of a TIFF in its stored layout as grey or RGB(A)
+    (OpenCV's TIFF decoder applies the orientation tag even when told not
+    to), or None for a layout this does not handle (OpenCV then tries)."""
     import tifffile
 
     try:
@@ -148,12 +148,8 @@ def _decode_tiff(raw: bytes) -> np.ndarray | None:
         arr = np.round(np.stack([(1 - c) * (1 - k), (1 - m) * (1 - k), (1 - y) * (1 - k)], -1) * top).astype(arr.dtype)
     elif photometric not in (1, 2):
         return None
-    if arr.ndim == 3 and arr.shape[2] == 2:  # grey + alpha: as OpenCV, drop nothing, keep both as BGRA-less grey
+    if arr.ndim == 3 and arr.shape[2] not in (3, 4):  # grey + alpha, extra samples: left to OpenCV
         return None
-    if arr.ndim == 3 and arr.shape[2] > 4:
-        return None
-    if arr.ndim == 3:
-        arr = cv2.cvtColor(arr, cv2.COLOR_RGB2BGR if arr.shape[2] == 3 else cv2.COLOR_RGBA2BGRA)
     return np.ascontiguousarray(arr)
 
 
@@ -163,10 +159,8 @@ def _read_raw(path: Path, raw: bytes, max_pixels: int) -> SourceImage:
     BT.709 tone curve, and the sensor's stored layout (LibRaw's rotation by
     the orientation flag is turned off, as for every other format: the tag
     is kept instead)."""
-    try:
-        import rawpy
-    except ImportError:  # pragma: no cover - rawpy is a dependency
-        raise _fail(path, "camera RAW needs the rawpy package") from None
+    import rawpy
+
     try:
         with rawpy.imread(io.BytesIO(raw)) as r:
             h, w = r.sizes.height, r.sizes.width
@@ -256,7 +250,7 @@ _TIFF_STRUCTURE = {254, 255, 256, 257, 258, 259, 262, 266, 273, 277, 278, 279, 2
 _DNG_TAGS = range(50706, 52600)  # DNG's own tags: the developed output is not a DNG
 
 
-def _tiff_ifd0(data: bytes) -> "Image.Exif":
+def tiff_ifd0(data: bytes) -> "Image.Exif":
     """IFD0 of a TIFF-structured file (TIFF, DNG and TIFF-based RAWs), read
     without decoding it (Pillow cannot open a DNG)."""
     exif = Image.Exif()
@@ -264,14 +258,15 @@ def _tiff_ifd0(data: bytes) -> "Image.Exif":
     return exif
 
 
-def _tiff_source_tags(source: bytes) -> tuple[dict, dict, str]:
+def _tiff_source_tags(source: bytes) -> tuple[dict, dict, str, bool]:
     """IFD0 tags (value, type) of a TIFF-structured file that are not about
-    its pixel layout, its EXIF and GPS sub-IFDs, and its byte order."""
-    exif = _tiff_ifd0(source)
+    its pixel layout, its EXIF and GPS sub-IFDs, its byte order, and
+    whether its pixels are compressed."""
+    exif = tiff_ifd0(source)
     info = exif._info  # the directory, with each tag's TIFF type
     keep = {t: (info[t], info.tagtype.get(t)) for t in info if t not in _TIFF_STRUCTURE and t not in _DNG_TAGS}
     sub = {0x8769: dict(exif.get_ifd(0x8769)), 0x8825: dict(exif.get_ifd(0x8825))}
-    return keep, sub, "<" if source[:2] == b"II" else ">"
+    return keep, sub, "<" if source[:2] == b"II" else ">", exif.get(259, 1) not in (1, None)
 
 
 def tiff_bytes(pixels: np.ndarray, tags: dict | None = None, sub_ifds: dict | None = None,
@@ -326,8 +321,7 @@ def _tiff_bytes(pixels: np.ndarray, source: bytes) -> bytes:
     ICC, resolution ...) and its EXIF and GPS sub-IFDs; deflate-compressed
     when the original was compressed at all, else uncompressed."""
     try:
-        tags, sub, order = _tiff_source_tags(source)
-        compressed = _tiff_ifd0(source).get(259, 1) not in (1, None)
+        tags, sub, order, compressed = _tiff_source_tags(source)
     except Exception:
         tags, sub, order, compressed = {}, {}, "<", False
     return tiff_bytes(pixels, tags, sub, order, deflate=compressed)
@@ -378,7 +372,7 @@ def metadata_blocks(data: bytes, fmt: str) -> list:
         return [c for k, c in _png_chunks(data) if k in _PNG_KEEP and k != b"tIME"]
     if fmt == "RAW" and not _tiff_structured(data):
         return [data[:0]]  # nothing Tiepoint can read, so nothing an output could keep
-    exif = _tiff_ifd0(data)
+    exif = tiff_ifd0(data)
     out = [(t, exif.get(t)) for t in _TIFF_KEEP if t != 305]
     out.append(sorted(exif.get_ifd(0x8769).items()))
     out.append(sorted(exif.get_ifd(0x8825).items()))

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 import pycolmap
 
+from ..io.colmap_arrays import load_points
 from ..io.images import ImageError, read_image, write_atomic
 from ..methods.colour import grey8
 from ..metrics import sobel_edges
@@ -202,6 +203,12 @@ def _per_image_table(vs: list[dict[str, Any]]) -> str:
     return "\n".join(rows)
 
 
+def _camera_centres(rec: pycolmap.Reconstruction) -> np.ndarray:
+    """Registered camera centres (N x 3) by image name, the same order in every variant."""
+    ids = sorted(rec.reg_image_ids(), key=lambda i: rec.image(i).name)
+    return np.array([rec.image(i).projection_center() for i in ids]).reshape(-1, 3)
+
+
 def _clouds(vs: list[dict[str, Any]]) -> str:
     out = ["<div class='figs'>"]
     for v in vs:
@@ -215,8 +222,7 @@ def _clouds(vs: list[dict[str, Any]]) -> str:
         pts = list(rec.points3D.values())
         xyz = np.array([p.xyz for p in pts]) if pts else np.zeros((0, 3))
         rgb = np.array([p.color for p in pts], float) if pts else np.zeros((0, 3))
-        ids = sorted(rec.reg_image_ids(), key=lambda i: rec.image(i).name)
-        cams = np.array([rec.image(i).projection_center() for i in ids])
+        cams = _camera_centres(rec)
         out.append(f"<figure>{_img(plots.cloud_views(xyz, rgb, cams, v['name']), 'image/png', v['name'])}"
                    f"<figcaption>{_esc(v['name'])}: {len(pts):,} points, {len(cams)} cameras</figcaption></figure>")
     out.append("</div>")
@@ -226,8 +232,6 @@ def _clouds(vs: list[dict[str, Any]]) -> str:
 def dense_figure(doc: dict[str, Any]) -> bytes | None:
     """Top views of every variant's dense cloud (colours as fused), or None
     when no variant has one."""
-    from ..sfm.dense import load_points
-
     clouds = []
     for v in doc["variants"]:
         if "dense_points" not in v:
@@ -241,9 +245,7 @@ def dense_figure(doc: dict[str, Any]) -> bytes | None:
         cams = np.zeros((0, 3))
         models = v["paths"].get("models") or []
         if models and (Path(models[0]) / "0" / "images.bin").exists():
-            rec = pycolmap.Reconstruction(Path(models[0]) / "0")
-            ids = sorted(rec.reg_image_ids(), key=lambda i: rec.image(i).name)  # the same order in every variant
-            cams = np.array([rec.image(i).projection_center() for i in ids]).reshape(-1, 3)
+            cams = _camera_centres(pycolmap.Reconstruction(Path(models[0]) / "0"))
         clouds.append((f"{v['name']}: {len(xyz):,} points", xyz, rgb, cams))
     return plots.cloud_tops(clouds) if any(len(c[1]) for c in clouds) else None
 

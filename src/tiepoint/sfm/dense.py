@@ -107,15 +107,20 @@ def _grey(path: Path) -> np.ndarray:
     return img.astype(np.float32) / 255.0
 
 
-def _view(rec: pycolmap.Reconstruction, image_id: int, folder: Path) -> stereo.View:
+def _view(rec: pycolmap.Reconstruction, image_id: int, folder: Path | None) -> stereo.View:
+    """Image ``image_id`` as a stereo view, its grey pixels read from
+    ``folder`` (or left blank where only the camera is needed)."""
     im = rec.image(image_id)
     cam = rec.camera(im.camera_id)
     pose = im.cam_from_world()
-    img = _grey(folder / im.name)
+    if folder is None:
+        img = np.zeros((cam.height, cam.width), np.float32)
+    else:
+        img = _grey(folder / im.name)
+        if img.shape != (cam.height, cam.width):
+            raise DenseError(f"{folder / im.name}: {img.shape[1]}x{img.shape[0]} pixels, "
+                             f"but the undistorted camera is {cam.width}x{cam.height}")
     K = np.asarray(cam.calibration_matrix(), dtype=np.float64)
-    if img.shape != (cam.height, cam.width):
-        raise DenseError(f"{folder / im.name}: {img.shape[1]}x{img.shape[0]} pixels, "
-                         f"but the undistorted camera is {cam.width}x{cam.height}")
     return stereo.View(img, K, np.asarray(pose.rotation.matrix(), float), np.asarray(pose.translation, float))
 
 
@@ -181,41 +186,29 @@ def _map_paths(dense: Path, name: str, kind: str) -> tuple[Path, Path]:
             dense / "stereo" / "normal_maps" / f"{name}.{kind}.bin")
 
 
-def _photometric_job(job: tuple) -> tuple[str, float, int]:
+def _photometric_job(job: tuple) -> None:
     dense, match, image_id, sources, opts = job
-    t = time.perf_counter()
     rec = pycolmap.Reconstruction(dense / "sparse")
-    name = rec.image(image_id).name
     ref = _view(rec, image_id, match)
-    srcs = [_view(rec, j, match) for j in sources]
     dmin, dmax = stereo.depth_range(ref, _points_of(rec, image_id))
-    depth, _ = stereo.depth_map(ref, srcs, dmin, dmax, opts.stereo)
-    dpath, npath = _map_paths(dense, name, "photometric")
+    depth, _ = stereo.depth_map(ref, [_view(rec, j, match) for j in sources], dmin, dmax, opts.stereo)
+    dpath, npath = _map_paths(dense, rec.image(image_id).name, "photometric")
     write_colmap_array(dpath, depth)
     write_colmap_array(npath, stereo.normal_map(depth, ref.K))
-    return name, time.perf_counter() - t, int((depth > 0).sum())
 
 
-def _geometric_job(job: tuple) -> tuple[str, int]:
+def _geometric_job(job: tuple) -> None:
     dense, image_id, sources, opts = job
     rec = pycolmap.Reconstruction(dense / "sparse")
-
-    def pose(i: int) -> stereo.View:
-        im = rec.image(i)
-        cam = rec.camera(im.camera_id)
-        p = im.cam_from_world()
-        return stereo.View(np.zeros((cam.height, cam.width), np.float32), np.asarray(cam.calibration_matrix(), float),
-                           np.asarray(p.rotation.matrix(), float), np.asarray(p.translation, float))
-
     name = rec.image(image_id).name
     depth = read_colmap_array(_map_paths(dense, name, "photometric")[0])
-    others = [(read_colmap_array(_map_paths(dense, rec.image(j).name, "photometric")[0]), pose(j)) for j in sources]
-    view = pose(image_id)
+    others = [(read_colmap_array(_map_paths(dense, rec.image(j).name, "photometric")[0]), _view(rec, j, None))
+              for j in sources]
+    view = _view(rec, image_id, None)
     geo = stereo.consistent(depth, view, others, opts.stereo)
     dpath, npath = _map_paths(dense, name, "geometric")
     write_colmap_array(dpath, geo)
     write_colmap_array(npath, stereo.normal_map(geo, view.K))
-    return name, int((geo > 0).sum())
 
 
 def _pool_map(func: Callable, jobs: list, workers: int) -> list:
@@ -268,14 +261,12 @@ def dense_reconstruct(model: Path, match_images: Path, colour_images: Path, out:
     cuda = opts.uses_cuda()
     if cuda:
         _patch_match_cuda(out, rec, sources, opts)
-        kind = "geometric"
     else:
-        res = _pool_map(_photometric_job, [(out, match, i, sources[i], opts) for i in ids], opts.jobs)
+        _pool_map(_photometric_job, [(out, match, i, sources[i], opts) for i in ids], opts.jobs)
         seconds["depth_maps"] = time.perf_counter() - t
         t = time.perf_counter()
-        res = _pool_map(_geometric_job, [(out, i, sources[i], opts) for i in ids], opts.jobs)
+        _pool_map(_geometric_job, [(out, i, sources[i], opts) for i in ids], opts.jobs)
         seconds["consistency"] = time.perf_counter() - t
-        kind = "geometric"
     # fusion reads the images listed in stereo/fusion.cfg
     names = [rec.image(i).name for i in ids]
     (out / "stereo" / "fusion.cfg").write_text("".join(n + "\n" for n in names))
@@ -288,7 +279,7 @@ def dense_reconstruct(model: Path, match_images: Path, colour_images: Path, out:
     fo.max_normal_error = opts.fusion_max_normal_error
     fused = out / "fused.ply"
     part = out / "fused.ply.part"
-    pycolmap.stereo_fusion(part, out, input_type=kind, options=fo, output_type="PLY")
+    pycolmap.stereo_fusion(part, out, input_type="geometric", options=fo, output_type="PLY")
     vis = out / "fused.ply.part.vis"  # COLMAP's visibility file (for Delaunay meshing) follows the cloud's name
     if vis.exists():
         vis.replace(out / "fused.ply.vis")
@@ -332,35 +323,3 @@ def _patch_match_cuda(out: Path, rec: pycolmap.Reconstruction, sources: dict[int
     po.window_radius = opts.stereo.window_radius
     po.filter_min_ncc = opts.stereo.filter_min_ncc
     pycolmap.patch_match_stereo(out, options=po)
-
-
-def load_points(ply: Path, colours: bool = False):
-    """The xyz columns of a fused PLY (binary little-endian, as COLMAP
-    writes it), N x 3 float64; with ``colours``, also its red, green and
-    blue columns (N x 3 uint8, zeros where the file has none)."""
-    data = Path(ply).read_bytes()
-    end = data.find(b"end_header\n")
-    if not data.startswith(b"ply") or end < 0:
-        raise ValueError(f"{ply}: not a PLY file")
-    head = data[:end].decode("ascii", "replace").splitlines()
-    if "format binary_little_endian 1.0" not in head:
-        raise ValueError(f"{ply}: only binary little-endian PLY is read")
-    sizes = {"float": "f4", "double": "f8", "uchar": "u1", "uint8": "u1", "int": "i4", "uint": "u4",
-             "float32": "f4", "float64": "f8", "short": "i2", "ushort": "u2", "char": "i1"}
-    fields, n, in_vertex = [], 0, False
-    for line in head:
-        parts = line.split()
-        if parts[:1] == ["element"]:
-            in_vertex = parts[1] == "vertex"
-            if in_vertex:
-                n = int(parts[2])
-        elif parts[:1] == ["property"] and in_vertex:
-            fields.append((parts[2], "<" + sizes[parts[1]]))
-    arr = np.frombuffer(data, dtype=np.dtype(fields), count=n, offset=end + len(b"end_header\n"))
-    xyz = np.stack([arr["x"], arr["y"], arr["z"]], axis=1).astype(np.float64)
-    if not colours:
-        return xyz
-    names = arr.dtype.names
-    rgb = (np.stack([arr[c] for c in ("red", "green", "blue")], axis=1).astype(np.uint8)
-           if all(c in names for c in ("red", "green", "blue")) else np.zeros((n, 3), np.uint8))
-    return xyz, rgb
