@@ -1,6 +1,7 @@
 """The dense clouds of one or more experiment workspaces (run with
 ``--dense``): a Markdown table of sparse and dense figures per variant, and
-optionally the report's top-view figure of the clouds as a PNG.
+optionally the report's top-view figure of the clouds as a PNG (256
+colours, for the README).
 
     python benchmarks/dense_figure.py ws-sofa [ws-buu ...] [--png docs/dense-sofa.png]
 
@@ -10,11 +11,23 @@ With several workspaces and ``--png``, the figure is of the first.
 from __future__ import annotations
 
 import argparse
+import io
 import json
 from pathlib import Path
 
 from tiepoint.io.images import write_atomic
 from tiepoint.report.html import dense_figure
+
+
+def _palette_png(png: bytes) -> bytes:
+    """The figure with a 256-colour palette: a third of the size, for a
+    picture kept in the repository."""
+    from PIL import Image
+
+    im = Image.open(io.BytesIO(png)).convert("RGB")
+    out = io.BytesIO()
+    im.quantize(colors=256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE).save(out, "PNG", optimize=True)
+    return out.getvalue()
 
 
 def main() -> None:
@@ -44,7 +57,7 @@ def main() -> None:
         png = dense_figure(json.loads((Path(args.workspaces[0]) / "results.json").read_text()))
         if png is None:
             raise SystemExit(f"{args.workspaces[0]}: no dense clouds (run compare with --dense)")
-        write_atomic(args.png, png)
+        write_atomic(args.png, _palette_png(png))
 
 
 if __name__ == "__main__":
