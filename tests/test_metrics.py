@@ -200,3 +200,29 @@ def test_edge_count_from_rgb_rows_equals_the_grey_plane_path(shape):
     for image in (rgb, np.ascontiguousarray(rgb[..., ::-1]), np.repeat(rgb[..., :1], 3, axis=2)):
         n, density = edge_stats(image)
         assert n == int(sobel_edges(image).sum()) and density == n / (shape[0] * shape[1])
+
+
+@pytest.mark.parametrize("shape", [(70, 90), (33, 8200), (1, 1), (2, 16500)])
+def test_planar_pass_against_numpy(shape):
+    """The block-and-plane pass of the metrics (32-bit lanes, row segments of
+    8192 pixels, 32-row blocks) against NumPy in int64 and float64: grey
+    histogram, colourfulness (Hasler and Suesstrunk 2003) and MSE, on sizes
+    that leave partial blocks and segments, and on saturated extremes."""
+    rng = np.random.default_rng(11)
+    a = rng.integers(0, 256, shape + (3,)).astype(np.uint8)
+    b = rng.integers(0, 256, shape + (3,)).astype(np.uint8)
+    a[:, : 3 * shape[1] // 4] = 255  # white against black: every product at its largest, and a
+    b[:, : 3 * shape[1] // 4] = 0  # 16500-pixel row's squared differences beyond 2^31
+    m = all_metrics(a, b, edges=False)
+    for side, img in (("original", a), ("enhanced", b)):
+        v = img.astype(np.int64)
+        level = (298936 * v[..., 0] + 587043 * v[..., 1] + 114021 * v[..., 2] + 500000) // 1000000
+        p = np.bincount(level.ravel(), minlength=256) / level.size
+        nz = p[p > 0]
+        assert m[side]["entropy"] == pytest.approx(-(nz * np.log2(nz)).sum(), rel=1e-12, abs=1e-12)
+        assert m[side]["mean"] == pytest.approx(level.mean(), rel=1e-12)
+        f = img.astype(np.float64)
+        rg, yb = f[..., 0] - f[..., 1], 0.5 * (f[..., 0] + f[..., 1]) - f[..., 2]
+        cm = math.sqrt(rg.var() + yb.var()) + 0.3 * math.sqrt(rg.mean() ** 2 + yb.mean() ** 2)
+        assert m[side]["colorfulness"] == pytest.approx(cm, rel=1e-9, abs=1e-9)
+    assert m["mse"] == ((a.astype(np.int64) - b) ** 2).sum() / a.size

@@ -49,6 +49,39 @@ def test_deterministic_and_input_untouched(natural, method):
     assert np.array_equal(natural, before)
 
 
+PLANAR = ["proposed", "amce", "clahe", "he", "clahe stretch=true", "sigmoid, autocontrast",
+          "gamma g=0.5, clahe, autocontrast low=0 high=100", "sigmoid form=logit k=2, he",
+          "he, autocontrast low=2 high=98", "stretch low=1 high=99, sigmoid"]
+
+
+def _planar_inputs(natural):
+    rng = np.random.default_rng(3)
+    vivid = rng.integers(0, 256, (64, 80, 3)).astype(np.uint8)
+    vivid[:20, :30] = (250, 245, 10)  # saturated and bright: brightening Y pushes R and G past 1
+    vivid[30:50, 40:70] = (5, 250, 250)
+    vivid[50:, :20] = (255, 255, 255)
+    odd = [rng.integers(0, 256, shape + (3,)).astype(np.uint8) for shape in [(1, 1), (1, 9), (7, 1), (5, 3)]]
+    rgba = np.concatenate([natural, natural[..., :1]], axis=2)
+    return [natural, vivid, rgba] + odd
+
+
+@pytest.mark.parametrize("method", PLANAR)
+def test_planar_uint8_path_gives_the_float_paths_bytes(natural, method, monkeypatch):
+    """uint8 RGB pipelines of luminance steps and an auto-contrast run on
+    planes (methods/rgb8.py); the float path is the reference, byte for byte."""
+    from tiepoint.methods import rgb8
+    from tiepoint.methods.pipeline import resolve as _resolve
+
+    images = _planar_inputs(natural)
+    calls = [c for c in _resolve(method) if c.step.name != "bilateral"]
+    assert rgb8.applies(images[0], calls)
+    fast = [enhance(im, method) for im in images]
+    monkeypatch.setattr(rgb8, "applies", lambda *a: False)
+    slow = [enhance(im, method) for im in images]
+    for im, f, s in zip(images, fast, slow):
+        assert f.shape == im.shape and np.array_equal(f, s), (method, im.shape)
+
+
 def test_named_methods_are_pipelines(natural):
     assert np.array_equal(enhance(natural, "proposed"),
                           enhance(natural, "sigmoid, clahe clip_matlab=0.01 tiles=8, autocontrast, bilateral"))

@@ -47,6 +47,27 @@ def test_clahe_on_grey_equals_opencv_exactly(natural):
     assert np.array_equal(enhance(grey, "clahe clip_matlab=0.01 tiles=4"), ref)
 
 
+def test_clahe_kernel_equals_opencv_on_odd_grids_and_clips():
+    """Tiepoint's CLAHE kernels against cv2.createCLAHE, pixel for pixel: sizes
+    the grid does not divide (OpenCV pads with reflect-101), one-pixel
+    planes, clip limits that clip nothing, everything, or leave a residual."""
+    rng = np.random.default_rng(7)
+    for trial in range(40):
+        h, w = (int(v) for v in rng.integers(1, 160, 2))
+        tx, ty = min(int(rng.integers(1, 11)), w), min(int(rng.integers(1, 11)), h)
+        clip = float(rng.choice([0.5, 1.0, 2.0, 3.55, 4.0, 40.0]))
+        if trial % 3 == 0:
+            plane = rng.integers(0, 256, (h, w)).astype(np.uint8)
+        elif trial % 3 == 1:  # smooth, low contrast: long runs of one level
+            field = cv2.resize(rng.random((4, 4)).astype(np.float32), (w, h))
+            plane = (field * 60 + 90).astype(np.uint8)
+        else:  # four levels only: most bins empty, a few far over the limit
+            plane = rng.integers(100, 104, (h, w)).astype(np.uint8)
+        ref = cv2.createCLAHE(clipLimit=clip, tileGridSize=(tx, ty)).apply(plane)
+        got = S.clahe_grid(plane, clip, (tx, ty))
+        assert np.array_equal(got, ref), (h, w, tx, ty, clip, trial)
+
+
 def test_clahe_tile_px_and_stretch(natural):
     grey = cv2.cvtColor(natural, cv2.COLOR_RGB2GRAY)
     # 128x96 with 32-pixel tiles is a 4x3 grid

@@ -155,52 +155,102 @@ def colour_stats(img, scale):
     return hist, s_rg, s_rg2, s_yb, s_yb2
 
 
-@nb.njit(**_JIT)
-def _add_colour8(r, g, b, hist, sums):
-    """One uint8 pixel into the grey histogram (Y = (298936 R + 587043 G +
-    114021 B) / 10^6 rounded half up) and the colourfulness sums
-    ``rg, rg^2, 2 yb, (2 yb)^2`` (int64, exact)."""
-    hist[(IWR * r + IWG * g + IWB * b + 500000) // 1000000] += 1
-    rg = r - g
-    yb2 = r + g - 2 * b
-    sums[0] += rg
-    sums[1] += rg * rg
-    sums[2] += yb2
-    sums[3] += yb2 * yb2
+# The metrics of uint8 RGB on row blocks split into planes (metrics.py feeds
+# them): Y by exact integer arithmetic, the colourfulness sums from the nine
+# first and second moments of R, G and B, the squared differences of a pair.
+# The products are narrowed to 32 bits on purpose (a row segment of
+# _SEGMENT pixels cannot overflow them), so that the loops vectorise eight
+# lanes wide; the totals are int64.
+_SEGMENT = 8192  # 8192 x 3 x 255^2 < 2^31
 
 
 @nb.njit(**_JIT)
-def colour_stats8(img):
-    """:func:`colour_stats` for uint8 RGB in exact integer arithmetic."""
-    h, w, _ = img.shape
-    hist = np.zeros(256, np.int64)
-    s = np.zeros(4, np.int64)
+def _grey_levels_row(r, g, b, out):
+    """``(298936 R + 587043 G + 114021 B + 500000) // 10^6`` (Y of YIQ
+    rounded half up) in uint32: the largest sum, 2.555e8, fits."""
+    for j in range(r.shape[0]):
+        x = np.uint32(np.uint32(r[j]) * np.uint32(IWR) + np.uint32(g[j]) * np.uint32(IWG)
+                      + np.uint32(b[j]) * np.uint32(IWB) + np.uint32(500000))
+        out[j] = np.uint8(x // np.uint32(1000000))
+
+
+@nb.njit(**_JIT)
+def _moments_row(r, g, b, m):
+    """Add sum R, G, B, R^2, G^2, B^2, RG, RB, GB of one row segment to ``m``."""
+    s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = s8 = np.int32(0)
+    for j in range(r.shape[0]):
+        x, y, z = np.int32(r[j]), np.int32(g[j]), np.int32(b[j])
+        s0 = np.int32(s0 + x)
+        s1 = np.int32(s1 + y)
+        s2 = np.int32(s2 + z)
+        s3 = np.int32(s3 + np.int32(x * x))
+        s4 = np.int32(s4 + np.int32(y * y))
+        s5 = np.int32(s5 + np.int32(z * z))
+        s6 = np.int32(s6 + np.int32(x * y))
+        s7 = np.int32(s7 + np.int32(x * z))
+        s8 = np.int32(s8 + np.int32(y * z))
+    m[0] += s0
+    m[1] += s1
+    m[2] += s2
+    m[3] += s3
+    m[4] += s4
+    m[5] += s5
+    m[6] += s6
+    m[7] += s7
+    m[8] += s8
+
+
+@nb.njit(**_JIT)
+def _ssd_row(r, g, b, r2, g2, b2):
+    s = np.int32(0)
+    for j in range(r.shape[0]):
+        d0 = np.int32(r[j]) - np.int32(r2[j])
+        d1 = np.int32(g[j]) - np.int32(g2[j])
+        d2 = np.int32(b[j]) - np.int32(b2[j])
+        s = np.int32(s + np.int32(d0 * d0 + d1 * d1 + d2 * d2))
+    return np.int64(s)
+
+
+@nb.njit(**_JIT)
+def _hist_row(levels, sub):
+    """Levels into four sub-histograms in turn (runs of one level do not
+    wait on each other)."""
+    w = levels.shape[0]
+    w4 = w // 4 * 4
+    for j in range(0, w4, 4):
+        sub[0, np.uintp(levels[j])] += 1
+        sub[1, np.uintp(levels[j + 1])] += 1
+        sub[2, np.uintp(levels[j + 2])] += 1
+        sub[3, np.uintp(levels[j + 3])] += 1
+    for j in range(w4, w):
+        sub[0, np.uintp(levels[j])] += 1
+
+
+@nb.njit(**_JIT)
+def colour_stats_planes8(r, g, b, sub, m, levels):
+    """Add a block of uint8 planes to the grey histogram ``sub`` (4 x 256
+    sub-histograms) and the moments ``m`` (9, int64); ``levels`` is a row
+    buffer."""
+    h, w = r.shape
     for i in range(h):
-        for j in range(w):
-            _add_colour8(np.int64(img[i, j, 0]), np.int64(img[i, j, 1]), np.int64(img[i, j, 2]), hist, s)
-    return hist, float(s[0]), float(s[1]), 0.5 * s[2], 0.25 * s[3]
+        for j0 in range(0, w, _SEGMENT):
+            j1 = min(j0 + _SEGMENT, w)
+            seg = levels[:j1 - j0]
+            _grey_levels_row(r[i, j0:j1], g[i, j0:j1], b[i, j0:j1], seg)
+            _hist_row(seg, sub)
+            _moments_row(r[i, j0:j1], g[i, j0:j1], b[i, j0:j1], m)
 
 
 @nb.njit(**_JIT)
-def pair_stats8(a, b):
-    """:func:`colour_stats8` of two same-shape uint8 RGB images (histogram
-    and the sums of :func:`_add_colour8` each) and the exact sum of their
-    squared differences, in one pass over both."""
-    h, w, _ = a.shape
-    ha = np.zeros(256, np.int64)
-    hb = np.zeros(256, np.int64)
-    sa = np.zeros(4, np.int64)
-    sb = np.zeros(4, np.int64)
-    ssd = 0
+def ssd_planes8(r, g, b, r2, g2, b2):
+    """Exact sum of squared differences of two blocks of uint8 planes."""
+    h, w = r.shape
+    s = 0
     for i in range(h):
-        for j in range(w):
-            r, g, bb = np.int64(a[i, j, 0]), np.int64(a[i, j, 1]), np.int64(a[i, j, 2])
-            r2, g2, b2 = np.int64(b[i, j, 0]), np.int64(b[i, j, 1]), np.int64(b[i, j, 2])
-            _add_colour8(r, g, bb, ha, sa)
-            _add_colour8(r2, g2, b2, hb, sb)
-            d0, d1, d2 = r - r2, g - g2, bb - b2
-            ssd += d0 * d0 + d1 * d1 + d2 * d2
-    return ha, sa, hb, sb, ssd
+        for j0 in range(0, w, _SEGMENT):
+            j1 = min(j0 + _SEGMENT, w)
+            s += _ssd_row(r[i, j0:j1], g[i, j0:j1], b[i, j0:j1], r2[i, j0:j1], g2[i, j0:j1], b2[i, j0:j1])
+    return s
 
 
 @nb.njit(**_JIT)
@@ -355,3 +405,244 @@ def sobel_thin_rgb8(rgb, lut, cutoff, thinning, out):
     """:func:`sobel_thin` of the metrics' grey levels of uint8 RGB (Y of YIQ
     through the tables ``lut``, :data:`Y8_LUT`), without a grey plane."""
     return _edges(np.zeros((1, 1), np.uint8), rgb, lut, True, cutoff, thinning, out)
+
+
+# ------------------------------------------------------------------ CLAHE
+# Zuiderveld's CLAHE with OpenCV's arithmetic (imgproc/src/clahe.cpp, 8-bit):
+# integer tile histograms, the excess above the limit spread as a batch plus
+# a strided residual, the cumulative sum times 255 / tile area in float32
+# rounded half to even, and bilinear interpolation of the four nearest tile
+# maps in float32.  tests/test_steps.py checks it against cv2.createCLAHE
+# pixel for pixel, including tile grids that do not divide the image.
+
+
+@nb.njit(**_JIT)
+def clahe_luts(src, tiles_x, tiles_y, tile_w, tile_h, limit):
+    """The 256-level map of every tile (row-major, ``tiles_y x tiles_x`` rows
+    of 256) from the plane ``src`` (already padded to whole tiles) with the
+    clip ``limit`` in pixels per bin (0: no clipping)."""
+    luts = np.zeros((tiles_y * tiles_x, 256), np.uint8)
+    scale = np.float32(255.0) / np.float32(tile_w * tile_h)
+    sub = np.zeros((4, 256), np.int32)  # four sub-histograms: runs of one level do not serialise
+    for t in range(tiles_y * tiles_x):
+        r0 = (t // tiles_x) * tile_h
+        c0 = (t % tiles_x) * tile_w
+        sub[:] = 0
+        for i in range(r0, r0 + tile_h):
+            row = src[i, c0:c0 + tile_w]
+            n4 = tile_w // 4 * 4
+            for j in range(0, n4, 4):
+                sub[0, np.uintp(row[j])] += 1
+                sub[1, np.uintp(row[j + 1])] += 1
+                sub[2, np.uintp(row[j + 2])] += 1
+                sub[3, np.uintp(row[j + 3])] += 1
+            for j in range(n4, tile_w):
+                sub[0, np.uintp(row[j])] += 1
+        hist = sub[0] + sub[1] + sub[2] + sub[3]
+        if limit > 0:
+            clipped = 0
+            for k in range(256):
+                if hist[k] > limit:
+                    clipped += hist[k] - limit
+                    hist[k] = limit
+            batch = clipped // 256
+            residual = clipped - batch * 256
+            hist += batch
+            if residual > 0:
+                step = max(256 // residual, 1)
+                k = 0
+                while k < 256 and residual > 0:
+                    hist[k] += 1
+                    k += step
+                    residual -= 1
+        s = 0
+        for k in range(256):
+            s += hist[k]
+            luts[t, k] = np.uint8(min(np.rint(np.float32(s) * scale), np.float32(255.0)))
+    return luts
+
+
+@nb.njit(**_JIT)
+def _clahe_span(src, out, packed, xa, xa1, ya, ya1, buf):
+    """One row's run of columns where the same four tile maps apply;
+    ``packed[v]`` holds their four levels for input level v.  (Whole views
+    and ``range(n)`` indices: Numba then knows no index is negative, and the
+    second loop vectorises.)"""
+    n = src.shape[0]
+    for x in range(n):
+        buf[x] = packed[np.uintp(src[x])]
+    for x in range(n):
+        q = buf[x]
+        a = np.float32(np.int32(q & np.uint32(255)))
+        b = np.float32(np.int32((q >> np.uint32(8)) & np.uint32(255)))
+        c = np.float32(np.int32((q >> np.uint32(16)) & np.uint32(255)))
+        d = np.float32(np.int32(q >> np.uint32(24)))
+        res = (a * xa1[x] + b * xa[x]) * ya1 + (c * xa1[x] + d * xa[x]) * ya
+        out[x] = np.uint8(np.int32(np.rint(res)))  # a convex mix of levels: never outside 0-255
+
+
+@nb.njit(**_JIT)
+def clahe_map(src, luts, tiles_x, tiles_y, tile_w, tile_h, out):
+    """Every pixel of ``src`` through the bilinear mix of its four nearest
+    tile maps (tile centres at half-tile offsets, clamped at the borders),
+    into ``out``."""
+    h, w = src.shape
+    xa = np.empty(w, np.float32)
+    xa1 = np.empty(w, np.float32)
+    start = np.full(tiles_x + 1, w, np.int64)  # span s: columns whose left tile is s - 1
+    stop = np.zeros(tiles_x + 1, np.int64)
+    inv_w = np.float32(1.0) / np.float32(tile_w)
+    for x in range(w):
+        f = np.float32(x) * inv_w - np.float32(0.5)
+        t1 = int(np.floor(f))
+        xa[x] = f - np.float32(t1)
+        xa1[x] = np.float32(1.0) - xa[x]
+        start[t1 + 1] = min(start[t1 + 1], x)
+        stop[t1 + 1] = max(stop[t1 + 1], x + 1)
+    packed = np.empty((tiles_x + 1, 256), np.uint32)
+    buf = np.empty(w, np.uint32)
+    inv_h = np.float32(1.0) / np.float32(tile_h)
+    band = -2
+    for y in range(h):
+        f = np.float32(y) * inv_h - np.float32(0.5)
+        t1 = int(np.floor(f))
+        ya = f - np.float32(t1)
+        ya1 = np.float32(1.0) - ya
+        if t1 != band:  # a new band of tile rows: pack its maps once
+            band = t1
+            p1 = max(t1, 0) * tiles_x
+            p2 = min(t1 + 1, tiles_y - 1) * tiles_x
+            for s in range(tiles_x + 1):
+                c1 = max(s - 1, 0)
+                c2 = min(s, tiles_x - 1)
+                for v in range(256):
+                    packed[s, v] = (np.uint32(luts[p1 + c1, v]) | (np.uint32(luts[p1 + c2, v]) << np.uint32(8))
+                                    | (np.uint32(luts[p2 + c1, v]) << np.uint32(16))
+                                    | (np.uint32(luts[p2 + c2, v]) << np.uint32(24)))
+        for s in range(tiles_x + 1):
+            if start[s] < stop[s]:
+                a, b = start[s], stop[s]
+                _clahe_span(src[y, a:b], out[y, a:b], packed[s], xa[a:b], xa1[a:b], ya, ya1, buf)
+
+
+# ------------------------------------------------------- uint8 RGB as planes
+# The same arithmetic as to_float_luma, sigmoid_printed, levels8_plane,
+# apply_luma, channel_histograms, affine_clip and quantise, sample for
+# sample, on the three uint8 planes of an RGB image: contiguous planes let
+# the loops vectorise, and recomputing Y from the planes is cheaper than
+# storing and reading a float32 copy of the image.  methods/rgb8.py runs
+# pipelines with them; tests/test_pipeline.py checks that the results are
+# bit-identical to the float path.
+
+_INV255 = np.float32(1.0 / 255.0)
+
+
+@nb.njit(**_JIT)
+def luma_levels8_planes(r, g, b, with_sigmoid, out):
+    """Y of YIQ of uint8 planes (as :func:`to_float_luma` computes it),
+    optionally through the printed sigmoid (:func:`sigmoid_printed`), as 256
+    levels (:func:`levels8_plane`) into ``out``."""
+    fr, fg, fb, fo = r.reshape(-1), g.reshape(-1), b.reshape(-1), out.reshape(-1)
+    wr, wg, wb = np.float32(WR), np.float32(WG), np.float32(WB)
+    for i in range(fo.size):
+        x = (wr * (np.float32(fr[i]) * _INV255) + wg * (np.float32(fg[i]) * _INV255)
+             + wb * (np.float32(fb[i]) * _INV255))
+        if with_sigmoid:
+            x = min(max(x, _F0), _F1)
+            q = np.sqrt(x)
+            x = q / (q + (_F1 - x))
+        v = x * np.float32(255.0) + 0.5  # float64, as levels8_plane adds it
+        fo[i] = np.uint8(np.int32(min(max(v, 0.0), 255.0)))
+
+
+@nb.njit(**_JIT)
+def luma_planes(r, g, b, out):
+    """Y of YIQ of uint8 planes as float32 (:func:`to_float_luma`'s ``y``)."""
+    fr, fg, fb, fo = r.reshape(-1), g.reshape(-1), b.reshape(-1), out.reshape(-1)
+    wr, wg, wb = np.float32(WR), np.float32(WG), np.float32(WB)
+    for i in range(fo.size):
+        fo[i] = (wr * (np.float32(fr[i]) * _INV255) + wg * (np.float32(fg[i]) * _INV255)
+                 + wb * (np.float32(fb[i]) * _INV255))
+
+
+@nb.njit(**_JIT)
+def _luma_row(r, g, b, y_new, new_scale, rr, gg, bb):
+    """One row of :func:`apply_luma` from uint8 planes into float rows."""
+    wr, wg, wb = np.float32(WR), np.float32(WG), np.float32(WB)
+    over = False
+    for j in range(rr.shape[0]):
+        fr = np.float32(r[j]) * _INV255
+        fg = np.float32(g[j]) * _INV255
+        fb = np.float32(b[j]) * _INV255
+        d = np.float32(y_new[j]) * new_scale - (wr * fr + wg * fg + wb * fb)
+        fr = max(fr + CR * d, _F0)
+        fg = max(fg + CG * d, _F0)
+        fb = max(fb + CB * d, _F0)
+        rr[j] = fr
+        gg[j] = fg
+        bb[j] = fb
+        over |= max(fr, max(fg, fb)) > _F1
+    if over:  # MATLAB ntsc2rgb: a pixel above 1 is divided by its maximum (rare)
+        for j in range(rr.shape[0]):
+            m = max(rr[j], max(gg[j], bb[j]))
+            if m > _F1:
+                rr[j] /= m
+                gg[j] /= m
+                bb[j] /= m
+
+
+@nb.njit(**_JIT)
+def _bins_row(v, nbins, out):
+    """Bin indices as :func:`channel_histograms` takes them (``nbins`` a power
+    of two, so ``v * nbins`` is exact in float32 as in float64)."""
+    top = nbins - 1
+    fb = np.float32(nbins)
+    for j in range(v.shape[0]):
+        out[j] = np.uint16(min(np.int32(v[j] * fb), top))
+
+
+@nb.njit(**_JIT)
+def luma_histograms_planes(r, g, b, y_new, new_scale, nbins):
+    """Histograms (``nbins`` bins over [0, 1], as :func:`channel_histograms`)
+    of the R, G and B that :func:`apply_luma` gives from uint8 planes and the
+    new luminance ``y_new`` (times ``new_scale``): 3 x nbins, int64."""
+    h, w = r.shape
+    hist = np.zeros((3, nbins), np.int64)
+    rows = np.empty((3, w), np.float32)
+    bins = np.empty((3, w), np.uint16)
+    for i in range(h):
+        _luma_row(r[i], g[i], b[i], y_new[i], new_scale, rows[0], rows[1], rows[2])
+        for c in range(3):
+            _bins_row(rows[c], nbins, bins[c])
+            hc = hist[c]
+            bc = bins[c]
+            for j in range(w):
+                hc[np.uintp(bc[j])] += 1
+    return hist
+
+
+@nb.njit(**_JIT)
+def luma_emit_planes(r, g, b, y_new, new_scale, lo, gain, stretch, out_r, out_g, out_b):
+    """The R, G and B of :func:`apply_luma` from uint8 planes, then (with
+    ``stretch``) :func:`affine_clip` by ``lo`` and ``gain``, quantised as
+    :func:`quantise` does, into three uint8 planes (which may be the input
+    planes: each row is read before it is written)."""
+    h, w = r.shape
+    rows = np.empty((3, w), np.float32)
+    for i in range(h):
+        _luma_row(r[i], g[i], b[i], y_new[i], new_scale, rows[0], rows[1], rows[2])
+        _emit_row(rows[0], lo, gain, stretch, out_r[i])
+        _emit_row(rows[1], lo, gain, stretch, out_g[i])
+        _emit_row(rows[2], lo, gain, stretch, out_b[i])
+
+
+@nb.njit(**_JIT)
+def _emit_row(v, lo, gain, stretch, out):
+    # x in [0, 1] here, so quantise's clip is a no-op; one loop per case keeps each simple
+    if stretch:
+        for j in range(v.shape[0]):
+            x = min(max((v[j] - lo) * gain, _F0), _F1)
+            out[j] = np.uint8(np.int32(np.float64(x) * 255.0 + 0.5))
+    else:
+        for j in range(v.shape[0]):
+            out[j] = np.uint8(np.int32(np.float64(v[j]) * 255.0 + 0.5))

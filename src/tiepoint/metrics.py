@@ -53,10 +53,45 @@ def _stats(image: np.ndarray) -> tuple[np.ndarray, float]:
     if c.ndim == 2:
         return grey_histogram(c if c.dtype == np.uint8 else grey8(c)), 0.0
     if c.dtype == np.uint8:
-        hist, s_rg, s_rg2, s_yb, s_yb2 = K.colour_stats8(c)
-    else:
-        hist, s_rg, s_rg2, s_yb, s_yb2 = K.colour_stats(c, _scale255(c))
+        return _stats8([c])[0][0]
+    hist, s_rg, s_rg2, s_yb, s_yb2 = K.colour_stats(c, _scale255(c))
     return hist.astype(np.float64), _cm(s_rg, s_rg2, s_yb, s_yb2, c.shape[0] * c.shape[1])
+
+
+_BLOCK_ROWS = 32  # rows split into planes at a time: three planes of a block stay in cache
+
+
+def _stats8(images: list[np.ndarray]) -> tuple[list[tuple[np.ndarray, float]], int]:
+    """Grey histogram and colourfulness of each same-shape uint8 RGB image,
+    and with two images the exact sum of their squared differences, in one
+    pass over blocks of rows split into planes (``kernels.colour_stats_planes8``,
+    ``kernels.ssd_planes8``).  Colourfulness comes from the moments:
+    sum rg = sum R - sum G, sum rg^2 = sum R^2 - 2 sum RG + sum G^2, and
+    likewise for 2 yb = R + G - 2 B."""
+    h, w = images[0].shape[:2]
+    bufs = [np.empty((3, _BLOCK_ROWS, w), np.uint8) for _ in images]
+    subs = [np.zeros((4, 256), np.int64) for _ in images]
+    moms = [np.zeros(9, np.int64) for _ in images]
+    levels = np.empty(w, np.uint8)
+    ssd = 0
+    for i0 in range(0, h, _BLOCK_ROWS):
+        n = min(_BLOCK_ROWS, h - i0)
+        planes = []
+        for img, buf, sub, m in zip(images, bufs, subs, moms):
+            p = [buf[0, :n], buf[1, :n], buf[2, :n]]
+            cv2.split(img[i0:i0 + n], p)
+            K.colour_stats_planes8(p[0], p[1], p[2], sub, m, levels)
+            planes.append(p)
+        if len(images) == 2:
+            ssd += K.ssd_planes8(*planes[0], *planes[1])
+    out = []
+    npx = h * w
+    for sub, m in zip(subs, moms):
+        m = m.astype(np.float64)
+        s_rg, s_rg2 = m[0] - m[1], m[3] - 2 * m[6] + m[4]
+        s_yb2x, s_yb2x2 = m[0] + m[1] - 2 * m[2], m[3] + m[4] + 4 * m[5] + 2 * m[6] - 4 * m[7] - 4 * m[8]
+        out.append((sub.sum(axis=0).astype(np.float64), _cm(s_rg, s_rg2, s_yb2x / 2, s_yb2x2 / 4, npx)))
+    return out, ssd
 
 
 def _hist(image_or_hist: np.ndarray) -> np.ndarray:
@@ -213,11 +248,7 @@ def metrics(original: np.ndarray, enhanced: np.ndarray | None = None, edges: boo
     _same_shape(original, enhanced)
     a, b = _colour(original), _colour(enhanced)
     if a.dtype == np.uint8 and b.dtype == np.uint8 and a.ndim == 3 and a.shape[2] == 3:
-        ha, sa, hb, sb, ssd = K.pair_stats8(a, b)  # one pass over both images
-        n = a.shape[0] * a.shape[1]
-        sa_, sb_ = sa.astype(np.float64), sb.astype(np.float64)
-        stats_a = (ha.astype(np.float64), _cm(sa_[0], sa_[1], sa_[2] / 2, sa_[3] / 4, n))
-        stats_b = (hb.astype(np.float64), _cm(sb_[0], sb_[1], sb_[2] / 2, sb_[3] / 4, n))
+        (stats_a, stats_b), ssd = _stats8([a, b])  # one pass over both images
         e = float(ssd) / a.size
     else:
         stats_a, stats_b, e = _stats(original), _stats(enhanced), mse(original, enhanced)

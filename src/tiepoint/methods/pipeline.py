@@ -18,6 +18,7 @@ import numpy as np
 from .. import kernels as K
 from .colour import _SCALE, check_image, luminance, merge_alpha, split_alpha, to_float
 from .steps import bilateral8, from_levels8
+from . import rgb8
 from .registry import LUMA, METHODS, STEPS, Step
 
 
@@ -131,7 +132,9 @@ def run(image: np.ndarray, pipeline: Pipeline) -> np.ndarray:
     (``kernels.apply_luma``).  Luminance planes of 256 levels (what CLAHE and
     HE return) stay 8-bit until a step needs floats.  The result is quantised
     once; when the last step is the bilateral filter and the image is 8-bit,
-    the filter runs on the quantised image (OpenCV's 8-bit kernel).
+    the filter runs on the quantised image (OpenCV's 8-bit kernel).  A uint8
+    RGB image whose pipeline is luminance steps and at most an auto-contrast
+    takes the planar path of ``rgb8.py``, which gives the same bytes.
     """
     check_image(image)
     colour, alpha = split_alpha(image)
@@ -140,7 +143,9 @@ def run(image: np.ndarray, pipeline: Pipeline) -> np.ndarray:
     if (colour.dtype == np.uint8 and calls and calls[-1].step.name == "bilateral"
             and calls[-1].step.domain_for(calls[-1].values) != LUMA):
         last8 = calls.pop()
-    if colour.ndim == 2 or colour.shape[2] == 1:
+    if rgb8.applies(colour, calls):
+        out = rgb8.run(colour, calls)
+    elif colour.ndim == 2 or colour.shape[2] == 1:
         f = to_float(colour)
         for call in calls:
             f = call.step.call(f, call.values)
