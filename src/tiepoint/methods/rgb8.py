@@ -12,7 +12,9 @@ every per-pixel kernel (``kernels.luma_levels8_planes``,
 float path's arithmetic on contiguous planes, where it vectorises.
 
 Auto-contrast takes one pass for the channel histograms and the last pass
-applies its map as it quantises; neither stores the float image.
+applies its map as it quantises; neither stores the float image.  The first
+pass (split, then Y) and the last (quantise, then interleave) go block by
+block, so each block is still in cache for its second half.
 """
 
 from __future__ import annotations
@@ -43,22 +45,24 @@ def run(colour: np.ndarray, calls: list) -> np.ndarray:
     """The pipeline ``calls`` (see :func:`applies`) on uint8 RGB ``colour``;
     a new uint8 HxWx3 image, equal to what the float path gives."""
     h, w = colour.shape[:2]
+    colour = np.ascontiguousarray(colour)
     planes = [np.empty((h, w), np.uint8) for _ in range(3)]
-    cv2.split(np.ascontiguousarray(colour), planes)
     auto = calls[-1] if calls[-1].step.name == "autocontrast" else None
     luma = calls[:-1] if auto is not None else list(calls)
-    first = 0
+    first, levels, sigmoid = 0, False, False
     if luma[0].step.name in LEVELS8_INPUT:
-        y = np.empty((h, w), np.uint8)
-        K.luma_levels8_planes(*planes, False, y)
+        levels = True
     elif (luma[0].step.name == "sigmoid" and luma[0].values.get("form") == "printed"
           and len(luma) > 1 and luma[1].step.name in LEVELS8_INPUT):
-        y = np.empty((h, w), np.uint8)
-        K.luma_levels8_planes(*planes, True, y)
-        first = 1
-    else:
-        y = np.empty((h, w), np.float32)
-        K.luma_planes(*planes, y)
+        levels, sigmoid, first = True, True, 1
+    y = np.empty((h, w), np.uint8 if levels else np.float32)
+    for a, b in _blocks(h, w):  # split a block, then make its Y while the block is in cache
+        p = [q[a:b] for q in planes]
+        cv2.split(colour[a:b], p)
+        if levels:
+            K.luma_levels8_planes(*p, sigmoid, y[a:b])
+        else:
+            K.luma_planes(*p, y[a:b])
     for call in luma[first:]:
         y = call.step.call(y, call.values)
     y = np.ascontiguousarray(y)
@@ -68,5 +72,19 @@ def run(colour: np.ndarray, calls: list) -> np.ndarray:
         hists = K.luma_histograms_planes(*planes, y, scale, _HIST_BINS)
         stretch = autocontrast_map(hists, auto.values["low"], auto.values["high"])
     lo, gain = stretch if stretch is not None else (np.float32(0.0), np.float32(1.0))
-    K.luma_emit_planes(*planes, y, scale, lo, gain, stretch is not None, *planes)  # in place, row by row
-    return cv2.merge(planes, np.empty((h, w, 3), np.uint8))
+    out = np.empty((h, w, 3), np.uint8)
+    for a, b in _blocks(h, w):  # quantise a block in place, then interleave it while it is in cache
+        p = [q[a:b] for q in planes]
+        K.luma_emit_planes(*p, y[a:b], scale, lo, gain, stretch is not None, *p)
+        cv2.merge(p, out[a:b])
+    return out
+
+
+_BLOCK_BYTES = 1 << 20  # three planes' rows per block: about 1 MB, which stays in cache
+
+
+def _blocks(h: int, w: int):
+    """Row ranges of blocks for the split and merge passes."""
+    rows = max(1, _BLOCK_BYTES // (3 * w))
+    for a in range(0, h, rows):
+        yield a, min(a + rows, h)
