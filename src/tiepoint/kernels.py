@@ -423,21 +423,13 @@ def clahe_luts(src, tiles_x, tiles_y, tile_w, tile_h, limit):
     clip ``limit`` in pixels per bin (0: no clipping)."""
     luts = np.zeros((tiles_y * tiles_x, 256), np.uint8)
     scale = np.float32(255.0) / np.float32(tile_w * tile_h)
-    sub = np.zeros((4, 256), np.int32)  # four sub-histograms: runs of one level do not serialise
+    sub = np.zeros((4, 256), np.int32)
     for t in range(tiles_y * tiles_x):
         r0 = (t // tiles_x) * tile_h
         c0 = (t % tiles_x) * tile_w
         sub[:] = 0
         for i in range(r0, r0 + tile_h):
-            row = src[i, c0:c0 + tile_w]
-            n4 = tile_w // 4 * 4
-            for j in range(0, n4, 4):
-                sub[0, np.uintp(row[j])] += 1
-                sub[1, np.uintp(row[j + 1])] += 1
-                sub[2, np.uintp(row[j + 2])] += 1
-                sub[3, np.uintp(row[j + 3])] += 1
-            for j in range(n4, tile_w):
-                sub[0, np.uintp(row[j])] += 1
+            _hist_row(src[i, c0:c0 + tile_w], sub)
         hist = sub[0] + sub[1] + sub[2] + sub[3]
         if limit > 0:
             clipped = 0
