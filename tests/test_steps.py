@@ -125,3 +125,18 @@ def test_bilateral_keeps_constant_and_step():
 def test_gamma():
     x = np.array([0.25, 1.0], np.float32)
     np.testing.assert_allclose(S.gamma(x, 0.5), [0.5, 1.0], atol=1e-6)
+
+
+@pytest.mark.parametrize("shape", [(300, 41, 3), (129, 17, 3), (1, 9, 3), (3, 5), (260, 30)])
+@pytest.mark.parametrize("diameter", [5, 3, 9])
+def test_bilateral_in_stripes_gives_opencvs_bytes(shape, diameter):
+    """The 8-bit filter runs on stripes of 128 rows plus its radius; every
+    pixel must come out as one OpenCV call on the whole image makes it,
+    including the rows at the stripe seams and at the image's own borders.
+    (The float filter is not striped: OpenCV scales its weight table to the
+    range of the image it is given, so stripes would change it.)"""
+    rng = np.random.default_rng(diameter)
+    img = rng.integers(0, 256, shape).astype(np.uint8)
+    img = cv2.GaussianBlur(img, (3, 3), 0) if min(shape[:2]) > 2 else img
+    ref = cv2.bilateralFilter(img, diameter, 25.5, 1.5, borderType=cv2.BORDER_REFLECT)
+    assert np.array_equal(S.bilateral8(img, 0.1, 1.5, diameter), ref)

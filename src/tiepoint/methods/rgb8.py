@@ -41,9 +41,11 @@ def applies(colour: np.ndarray, calls: list) -> bool:
     return bool(body) and all(c.step.domain_for(c.values) == LUMA for c in body)
 
 
-def run(colour: np.ndarray, calls: list) -> np.ndarray:
-    """The pipeline ``calls`` (see :func:`applies`) on uint8 RGB ``colour``;
-    a new uint8 HxWx3 image, equal to what the float path gives."""
+def run(colour: np.ndarray, calls: list, bilateral: dict | None = None) -> np.ndarray:
+    """The pipeline ``calls`` (see :func:`applies`) on uint8 RGB ``colour``,
+    then, given its parameters, the 8-bit bilateral filter
+    (``steps.bilateral8``); a new uint8 HxWx3 image, equal to what the float
+    path gives."""
     h, w = colour.shape[:2]
     colour = np.ascontiguousarray(colour)
     planes = [np.empty((h, w), np.uint8) for _ in range(3)]
@@ -73,10 +75,35 @@ def run(colour: np.ndarray, calls: list) -> np.ndarray:
         stretch = autocontrast_map(hists, auto.values["low"], auto.values["high"])
     lo, gain = stretch if stretch is not None else (np.float32(0.0), np.float32(1.0))
     out = np.empty((h, w, 3), np.uint8)
-    for a, b in _blocks(h, w):  # quantise a block in place, then interleave it while it is in cache
-        p = [q[a:b] for q in planes]
-        K.luma_emit_planes(*p, y[a:b], scale, lo, gain, stretch is not None, *p)
-        cv2.merge(p, out[a:b])
+    if bilateral is None:
+        for a, b in _blocks(h, w):  # quantise a block in place, then interleave it while it is in cache
+            p = [q[a:b] for q in planes]
+            K.luma_emit_planes(*p, y[a:b], scale, lo, gain, stretch is not None, *p)
+            cv2.merge(p, out[a:b])
+        return out
+    # Quantise, interleave and filter stripe by stripe: each stripe carries the
+    # filter's radius of rows above and below, so the result is the same as
+    # filtering the whole quantised image (steps.bilateral8), and the image
+    # before the filter is never written out whole.
+    d, sc, ss = int(bilateral["diameter"]), float(bilateral["sigma_color"]) * 255.0, float(bilateral["sigma_space"])
+    if d < 1 or sc <= 0 or ss <= 0:
+        raise ValueError("bilateral needs diameter >= 1 and positive sigmas")
+    radius = max(d // 2, 1)
+    rows = max(8, _BLOCK_BYTES // (3 * w))
+    tall = min(rows + 2 * radius, h)
+    done = np.empty((3, tall, w), np.uint8)
+    merged = np.empty((tall, w, 3), np.uint8)
+    filtered = np.empty((tall, w, 3), np.uint8)
+    for a in range(0, h, rows):
+        b = min(a + rows, h)
+        top, bottom = max(a - radius, 0), min(b + radius, h)
+        n = bottom - top
+        p = [q[top:bottom] for q in planes]
+        dp = [done[0, :n], done[1, :n], done[2, :n]]
+        K.luma_emit_planes(*p, y[top:bottom], scale, lo, gain, stretch is not None, *dp)
+        cv2.merge(dp, merged[:n])
+        cv2.bilateralFilter(merged[:n], d, sc, ss, dst=filtered[:n], borderType=cv2.BORDER_REFLECT)
+        out[a:b] = filtered[a - top:b - top]
     return out
 
 

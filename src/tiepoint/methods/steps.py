@@ -244,6 +244,7 @@ def bilateral(img: np.ndarray, sigma_color: float = 0.1, sigma_space: float = 1.
     if diameter < 1 or sigma_color <= 0 or sigma_space <= 0:
         raise ValueError("bilateral needs diameter >= 1 and positive sigmas")
     img = from_levels8(img)
+    # one call on the whole image: OpenCV's float kernel scales its weight table to the image's own range
     return cv2.bilateralFilter(np.ascontiguousarray(img), int(diameter), float(sigma_color),
                                float(sigma_space), borderType=cv2.BORDER_REFLECT)
 
@@ -254,5 +255,29 @@ def bilateral8(img8: np.ndarray, sigma_color: float = 0.1, sigma_space: float = 
     scaled to 0-255 (OpenCV's 8-bit kernel, about three times faster than the
     float one; the pipeline uses it when the filter is the last step of an
     8-bit image, where it differs from the float filter by at most one level)."""
-    return cv2.bilateralFilter(img8, int(diameter), float(sigma_color) * 255.0, float(sigma_space),
-                               borderType=cv2.BORDER_REFLECT)
+    return _bilateral_stripes(np.ascontiguousarray(img8), int(diameter), float(sigma_color) * 255.0,
+                              float(sigma_space))
+
+
+_STRIPE_ROWS = 128
+
+
+def _bilateral_stripes(img: np.ndarray, diameter: int, sigma_color: float, sigma_space: float) -> np.ndarray:
+    """``cv2.bilateralFilter(img, ...)`` with reflected borders, run on
+    stripes of 128 rows plus the filter's radius above and below.  Every
+    output pixel sees the same neighbourhood as in one call on the whole
+    image, so the bytes are the same (tests/test_steps.py), but OpenCV's
+    bordered copy of its input is a few megabytes instead of the whole frame:
+    glibc reuses it from stripe to stripe instead of mapping and faulting in
+    60 MB per call (a tenth of the filter's time on a 20 MP frame)."""
+    h = img.shape[0]
+    radius = max(diameter // 2, 1)  # OpenCV's radius for a given diameter
+    out = np.empty_like(img)
+    buf = np.empty((min(_STRIPE_ROWS + 2 * radius, h),) + img.shape[1:], img.dtype)
+    for a in range(0, h, _STRIPE_ROWS):
+        b = min(a + _STRIPE_ROWS, h)
+        lo, hi = max(a - radius, 0), min(b + radius, h)
+        res = cv2.bilateralFilter(img[lo:hi], diameter, sigma_color, sigma_space, dst=buf[:hi - lo],
+                                  borderType=cv2.BORDER_REFLECT)
+        out[a:b] = res[a - lo:b - lo]
+    return out
