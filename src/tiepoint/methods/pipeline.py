@@ -144,7 +144,8 @@ def run(image: np.ndarray, pipeline: Pipeline) -> np.ndarray:
             and calls[-1].step.domain_for(calls[-1].values) != LUMA):
         last8 = calls.pop()
     if rgb8.applies(colour, calls):
-        out = rgb8.run(colour, calls, None if last8 is None else last8.values)
+        out = rgb8.run(colour, calls, None if last8 is None else
+                       {k: v for k, v in last8.values.items() if k != "on"})
         last8 = None
     elif colour.ndim == 2 or colour.shape[2] == 1:
         f = to_float(colour)

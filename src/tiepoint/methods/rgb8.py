@@ -24,7 +24,7 @@ import numpy as np
 
 from .. import kernels as K
 from .registry import LUMA
-from .steps import _HIST_BINS, autocontrast_map
+from .steps import _HIST_BINS, autocontrast_map, bilateral8_striped
 
 #: Steps that start by quantising Y to 256 levels, so the levels can be made
 #: straight from the planes.
@@ -33,8 +33,8 @@ LEVELS8_INPUT = frozenset({"clahe", "he"})
 
 def applies(colour: np.ndarray, calls: list) -> bool:
     """Whether :func:`run` takes this pipeline: a uint8 RGB image, and one or
-    more luminance steps followed by at most one auto-contrast (a final
-    bilateral filter is the caller's)."""
+    more luminance steps followed by at most one auto-contrast (the caller
+    passes a final 8-bit bilateral filter to :func:`run` separately)."""
     if colour.dtype != np.uint8 or colour.ndim != 3 or colour.shape[2] != 3 or not calls:
         return False
     body = calls[:-1] if calls[-1].step.name == "autocontrast" else calls
@@ -43,9 +43,9 @@ def applies(colour: np.ndarray, calls: list) -> bool:
 
 def run(colour: np.ndarray, calls: list, bilateral: dict | None = None) -> np.ndarray:
     """The pipeline ``calls`` (see :func:`applies`) on uint8 RGB ``colour``,
-    then, given its parameters, the 8-bit bilateral filter
-    (``steps.bilateral8``); a new uint8 HxWx3 image, equal to what the float
-    path gives."""
+    then, given its parameters (``sigma_color``, ``sigma_space``,
+    ``diameter``), the 8-bit bilateral filter (``steps.bilateral8``); a new
+    uint8 HxWx3 image, equal to what the float path gives."""
     h, w = colour.shape[:2]
     colour = np.ascontiguousarray(colour)
     planes = [np.empty((h, w), np.uint8) for _ in range(3)]
@@ -74,37 +74,28 @@ def run(colour: np.ndarray, calls: list, bilateral: dict | None = None) -> np.nd
         hists = K.luma_histograms_planes(*planes, y, scale, _HIST_BINS)
         stretch = autocontrast_map(hists, auto.values["low"], auto.values["high"])
     lo, gain = stretch if stretch is not None else (np.float32(0.0), np.float32(1.0))
-    out = np.empty((h, w, 3), np.uint8)
     if bilateral is None:
+        out = np.empty((h, w, 3), np.uint8)
         for a, b in _blocks(h, w):  # quantise a block in place, then interleave it while it is in cache
             p = [q[a:b] for q in planes]
             K.luma_emit_planes(*p, y[a:b], scale, lo, gain, stretch is not None, *p)
             cv2.merge(p, out[a:b])
         return out
-    # Quantise, interleave and filter stripe by stripe: each stripe carries the
-    # filter's radius of rows above and below, so the result is the same as
-    # filtering the whole quantised image (steps.bilateral8), and the image
-    # before the filter is never written out whole.
-    d, sc, ss = int(bilateral["diameter"]), float(bilateral["sigma_color"]) * 255.0, float(bilateral["sigma_space"])
-    if d < 1 or sc <= 0 or ss <= 0:
-        raise ValueError("bilateral needs diameter >= 1 and positive sigmas")
-    radius = max(d // 2, 1)
-    rows = max(8, _BLOCK_BYTES // (3 * w))
-    tall = min(rows + 2 * radius, h)
-    done = np.empty((3, tall, w), np.uint8)
-    merged = np.empty((tall, w, 3), np.uint8)
-    filtered = np.empty((tall, w, 3), np.uint8)
-    for a in range(0, h, rows):
-        b = min(a + rows, h)
-        top, bottom = max(a - radius, 0), min(b + radius, h)
+    # With the filter, quantise and interleave stripe by stripe as it asks
+    # for them (the stripes overlap by the filter's radius, so nothing is
+    # quantised in place), and never hold the unfiltered image whole.
+    scratch: list[np.ndarray] = []  # the quantised planes of one stripe, grown as needed
+
+    def rows_of(top: int, bottom: int, buf: np.ndarray) -> np.ndarray:
         n = bottom - top
-        p = [q[top:bottom] for q in planes]
-        dp = [done[0, :n], done[1, :n], done[2, :n]]
-        K.luma_emit_planes(*p, y[top:bottom], scale, lo, gain, stretch is not None, *dp)
-        cv2.merge(dp, merged[:n])
-        cv2.bilateralFilter(merged[:n], d, sc, ss, dst=filtered[:n], borderType=cv2.BORDER_REFLECT)
-        out[a:b] = filtered[a - top:b - top]
-    return out
+        if not scratch or scratch[0].shape[1] < n:
+            scratch[:] = [np.empty((3, n, w), np.uint8)]
+        dp = [scratch[0][c, :n] for c in range(3)]
+        K.luma_emit_planes(*(q[top:bottom] for q in planes), y[top:bottom], scale, lo, gain,
+                           stretch is not None, *dp)
+        return cv2.merge(dp, buf)
+
+    return bilateral8_striped(rows_of, (h, w, 3), **bilateral)
 
 
 _BLOCK_BYTES = 1 << 20  # three planes' rows per block: about 1 MB, which stays in cache

@@ -255,29 +255,43 @@ def bilateral8(img8: np.ndarray, sigma_color: float = 0.1, sigma_space: float = 
     scaled to 0-255 (OpenCV's 8-bit kernel, about three times faster than the
     float one; the pipeline uses it when the filter is the last step of an
     8-bit image, where it differs from the float filter by at most one level)."""
-    return _bilateral_stripes(np.ascontiguousarray(img8), int(diameter), float(sigma_color) * 255.0,
-                              float(sigma_space))
+    img8 = np.ascontiguousarray(img8)
+    return bilateral8_striped(lambda top, bottom, buf: img8[top:bottom], img8.shape, sigma_color, sigma_space,
+                              diameter)
 
 
-_STRIPE_ROWS = 128
+_STRIPE_BYTES = 2 << 20
 
 
-def _bilateral_stripes(img: np.ndarray, diameter: int, sigma_color: float, sigma_space: float) -> np.ndarray:
-    """``cv2.bilateralFilter(img, ...)`` with reflected borders, run on
-    stripes of 128 rows plus the filter's radius above and below.  Every
-    output pixel sees the same neighbourhood as in one call on the whole
-    image, so the bytes are the same (tests/test_steps.py), but OpenCV's
-    bordered copy of its input is a few megabytes instead of the whole frame:
-    glibc reuses it from stripe to stripe instead of mapping and faulting in
-    60 MB per call (a tenth of the filter's time on a 20 MP frame)."""
-    h = img.shape[0]
-    radius = max(diameter // 2, 1)  # OpenCV's radius for a given diameter
-    out = np.empty_like(img)
-    buf = np.empty((min(_STRIPE_ROWS + 2 * radius, h),) + img.shape[1:], img.dtype)
-    for a in range(0, h, _STRIPE_ROWS):
-        b = min(a + _STRIPE_ROWS, h)
-        lo, hi = max(a - radius, 0), min(b + radius, h)
-        res = cv2.bilateralFilter(img[lo:hi], diameter, sigma_color, sigma_space, dst=buf[:hi - lo],
-                                  borderType=cv2.BORDER_REFLECT)
-        out[a:b] = res[a - lo:b - lo]
+def bilateral8_striped(rows_of, shape: tuple[int, ...], sigma_color: float = 0.1, sigma_space: float = 1.0,
+                       diameter: int = 5) -> np.ndarray:
+    """:func:`bilateral8` of an 8-bit image of ``shape`` whose rows
+    ``top:bottom`` ``rows_of(top, bottom, buf)`` returns (in ``buf``, a
+    scratch array of at least that many rows, or as a view of its own).
+
+    OpenCV's filter runs on stripes of about 2 MB plus the filter's radius
+    of rows above and below, so every output pixel sees the same
+    neighbourhood as in one call on the whole image and gets the same bytes
+    (tests/test_steps.py).  OpenCV's bordered copy of its input is then a
+    stripe, not the whole frame: glibc reuses it from stripe to stripe
+    instead of mapping and faulting in 60 MB per call, a sixth of the
+    filter's time on a 20 MP frame.  A caller that makes the image row by
+    row (``rgb8.run``) never has to hold it whole.
+    """
+    if diameter < 1 or sigma_color <= 0 or sigma_space <= 0:
+        raise ValueError("bilateral needs diameter >= 1 and positive sigmas")
+    h = shape[0]
+    d, sc, ss = int(diameter), float(sigma_color) * 255.0, float(sigma_space)
+    radius = max(d // 2, 1)  # OpenCV's radius for a given diameter
+    rows = max(16, _STRIPE_BYTES // max(1, int(np.prod(shape[1:]))))
+    tall = min(rows + 2 * radius, h)
+    scratch = np.empty((tall,) + tuple(shape[1:]), np.uint8)
+    filtered = np.empty_like(scratch)
+    out = np.empty(tuple(shape), np.uint8)
+    for a in range(0, h, rows):
+        b = min(a + rows, h)
+        top, bottom = max(a - radius, 0), min(b + radius, h)
+        src = rows_of(top, bottom, scratch[:bottom - top])
+        cv2.bilateralFilter(src, d, sc, ss, dst=filtered[:bottom - top], borderType=cv2.BORDER_REFLECT)
+        out[a:b] = filtered[a - top:b - top]
     return out
