@@ -15,10 +15,11 @@ and for a real copr image, it prints:
 * peak memory of each method per megapixel (tracemalloc: NumPy and OpenCV
   arrays).
 
-It runs with the system allocator's settings, as a program that imports
-Tiepoint gets them; ``--keep-freed-memory`` measures with those of Tiepoint's
-command line (``tiepoint.memory.keep_freed_memory``).  The baselines and the
-steps are always measured under the same settings.
+It runs with the system allocator's settings.  ``--keep-freed-memory``
+makes glibc keep freed blocks for reuse, which takes the page faults of
+fresh buffers out of every figure; the JPEG decode, which writes a fresh
+image each time, gains the most from it.  The baselines and the steps are
+always measured under the same settings.
 """
 
 from __future__ import annotations
@@ -32,13 +33,28 @@ import cv2
 import numpy as np
 
 from tiepoint import enhance
-from tiepoint.memory import keep_freed_memory
 from tiepoint.methods import METHODS
 from tiepoint.methods import steps as S
 from tiepoint.methods.colour import luminance, to_float
 from tiepoint.metrics import edge_stats, metrics
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def keep_freed_memory():
+    """glibc only: serve large blocks from the heap and keep freed ones
+    (mallopt M_MMAP_MAX = 0, M_TRIM_THRESHOLD = 1 GB), so that a buffer
+    freed by one call is reused by the next instead of being mapped and
+    faulted in again 4 KiB at a time.  Returns whether it took effect."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        mallopt = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    return bool(mallopt(-4, 0)) and bool(mallopt(-1, 1 << 30))
 
 
 def best_interleaved(funcs, repeat):
@@ -111,12 +127,12 @@ def main():
     ap.add_argument("--copr", default=str(ROOT.parent / "shared/data/copr/images/IMG_0022.jpg"))
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--keep-freed-memory", action="store_true",
-                    help="allocator settings of the command line (tiepoint.memory.keep_freed_memory)")
+                    help="glibc keeps freed blocks for reuse: no page faults for fresh buffers")
     args = ap.parse_args()
     cv2.setNumThreads(args.threads)
     kept = keep_freed_memory() if args.keep_freed_memory else False
     print(f"OpenCV {cv2.__version__}, {args.threads} thread(s), best of {args.repeat}, "
-          f"{'freed memory kept for reuse, as the command line does' if kept else 'system allocator settings'}")
+          f"{'freed memory kept for reuse' if kept else 'system allocator settings'}")
     bench("synthetic Phantom 4 Pro frame", synthetic_phantom(), args.repeat)
     p = Path(args.copr)
     if p.exists():

@@ -428,15 +428,9 @@ def _worker_context():
         return multiprocessing.get_context("spawn")
 
 
-def _warm_worker(keep_memory: bool = False) -> None:
-    """Compile (or load from the cache) the kernels before the first file;
-    keep freed memory for the next file where the parent does
-    (``tiepoint.memory``)."""
-    from .memory import keep_freed_memory
+def _warm_worker() -> None:
+    """Compile (or load from the cache) the kernels before the first file."""
     from .methods import enhance
-
-    if keep_memory:
-        keep_freed_memory()
 
     enhance(np.zeros((8, 8, 3), np.uint8), "proposed")
 
@@ -480,10 +474,8 @@ def _execute(tasks: list[Task], pipeline: str, quality: int, max_pixels: int, jo
             yield process_file(t, pipeline, quality, max_pixels)
         return
     summary.executor = f"{jobs} processes"
-    from . import memory
-
     with ProcessPoolExecutor(max_workers=jobs, mp_context=_worker_context(),
-                             initializer=_warm_worker, initargs=(memory.is_kept(),)) as pool:
+                             initializer=_warm_worker) as pool:
         futures = [pool.submit(process_file, t, pipeline, quality, max_pixels) for t in tasks]
         for fut in as_completed(futures):
             yield fut.result()

@@ -8,14 +8,12 @@ import csv
 import io
 import json
 import math
-import os
 import sys
 import zlib
 from pathlib import Path
 from typing import Any
 
 from . import __version__
-from .memory import keep_freed_memory
 from .sfm.workspace import Workspace, strict_json
 
 EXAMPLES = {
@@ -691,15 +689,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-#: Commands that stream frames through the image core, whose processes keep
-#: freed memory for the next frame (tiepoint.memory).
-_IMAGE_COMMANDS = {cmd_enhance, cmd_frames, cmd_metrics, cmd_degrade}
-
-
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.func in _IMAGE_COMMANDS and not os.environ.get("TIEPOINT_SYSTEM_MALLOC"):
-        keep_freed_memory()
     return int(args.func(args) or 0)
 
 
