@@ -128,8 +128,8 @@ def clahe(y: np.ndarray, clip: float | None = None, tiles: int = 8, tile_px: int
     pixels), histograms of 256 bins clipped at ``clip`` times the mean bin
     height with the excess spread evenly, bilinear interpolation between the
     four nearest tile maps: OpenCV's arithmetic to the last bit
-    (``kernels.clahe_luts``, ``kernels.clahe_map``; a quarter faster than
-    ``cv2.createCLAHE`` on one thread), on the luminance quantised to 256
+    (``kernels.clahe_luts``, ``kernels.clahe_map``; in about a third of
+    ``cv2.createCLAHE``'s time on one thread), on the luminance quantised to 256
     levels as in MATLAB ``adapthisteq`` (NBins = 256).  See
     :func:`clahe_clip` for the three clip spellings (OpenCV's is the default
     meaning, 4.0 the default value).  ``stretch=True`` adds the second paper's
