@@ -160,7 +160,7 @@ def test_edges_equal_a_direct_reference(shape):
 def test_grey_levels_of_every_8bit_colour():
     """The metrics' grey level of uint8 RGB is Y of YIQ rounded half up,
     ``(298936 R + 587043 G + 114021 B + 500000) // 10^6`` in exact integers;
-    the table-and-shift kernel that computes it must agree on all 2^24
+    the uint32 kernels that compute it must agree on all 2^24
     colours, not only on the ones a test image happens to contain."""
     from tiepoint.methods.colour import grey8
 

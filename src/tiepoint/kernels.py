@@ -21,12 +21,6 @@ CR, CG, CB = np.float32(_C[0]), np.float32(_C[1]), np.float32(_C[2])
 _F0, _F1 = np.float32(0.0), np.float32(1.0)
 # Y weights as integers over 10^6: exact Y of 8-bit values, rounded half up
 IWR, IWG, IWB = 298936, 587043, 114021
-# The same rounding without a division: per-channel tables of w x v x 2^20 / 10^6
-# (rounded), summed and shifted.  (Y8_LUT[0][r] + Y8_LUT[1][g] + Y8_LUT[2][b] + 2^19) >> 20
-# equals (IWR r + IWG g + IWB b + 500000) // 10^6 for every one of the 2^24 colours
-# (checked exhaustively in tests/test_metrics.py).
-_V = np.arange(256, dtype=np.int64)
-Y8_LUT = np.stack([(w * _V * (1 << 20) + 500_000) // 1_000_000 for w in (IWR, IWG, IWB)]).astype(np.int32)
 
 
 @nb.njit(**_JIT)
@@ -266,20 +260,23 @@ def sum_sq_diff8(a, b):
 
 
 @nb.njit(**_JIT)
-def _grey_row8(row, lut, out):
-    """One row of :func:`grey_plane8`."""
-    lr, lg, lb = lut[0], lut[1], lut[2]
-    half = np.int32(1 << 19)
+def _grey_row8(row, out):
+    """Grey levels of one row of uint8 RGB (W x 3) by the formula of
+    :func:`_grey_levels_row`.  Indexing the row as flat bytes (``3 j``,
+    ``3 j + 1``, ``3 j + 2``) lets the loop vectorise with interleaved
+    loads; the same reads as ``row[j, c]`` do not, and table lookups cannot."""
+    flat = row.reshape(-1)
     for j in range(out.shape[0]):
-        out[j] = np.uint8((lr[row[j, 0]] + lg[row[j, 1]] + lb[row[j, 2]] + half) >> 20)
+        x = np.uint32(np.uint32(flat[3 * j]) * np.uint32(IWR) + np.uint32(flat[3 * j + 1]) * np.uint32(IWG)
+                      + np.uint32(flat[3 * j + 2]) * np.uint32(IWB) + np.uint32(500000))
+        out[j] = np.uint8(x // np.uint32(1000000))
 
 
 @nb.njit(**_JIT)
-def grey_plane8(img, lut, out):
-    """Y of YIQ of uint8 RGB, rounded half up, through the tables ``lut``
-    (:data:`Y8_LUT`)."""
+def grey_plane8(img, out):
+    """Y of YIQ of uint8 RGB, rounded half up (the metrics' grey levels)."""
     for i in range(img.shape[0]):
-        _grey_row8(img[i], lut, out[i])
+        _grey_row8(img[i], out[i])
 
 
 @nb.njit(**_JIT)
@@ -351,7 +348,7 @@ def _thin_row(bc, bp, bn, xc, yc, cutoff, thinning, orow):
 
 
 @nb.njit(**_JIT)
-def _edges(g, rgb, lut, from_rgb, cutoff, thinning, out):
+def _edges(g, rgb, from_rgb, cutoff, thinning, out):
     """The loop of :func:`sobel_thin` over the grey plane ``g``, or with
     ``from_rgb`` over grey rows made on the fly from uint8 RGB ``rgb``.
     Row k's grey levels and b live in slot ``k % 3`` of small ring buffers,
@@ -364,13 +361,13 @@ def _edges(g, rgb, lut, from_rgb, cutoff, thinning, out):
     df = np.zeros(w + 2, np.int32)
     ring = np.zeros((3, w), np.uint8)
     if from_rgb and h > 0:
-        _grey_row8(rgb[0], lut, ring[0])
+        _grey_row8(rgb[0], ring[0])
     count = 0
     for k in range(h + 1):  # make b of row k, then decide row k - 1
         if k < h:
             if from_rgb:
                 if k + 1 < h:
-                    _grey_row8(rgb[k + 1], lut, ring[(k + 1) % 3])
+                    _grey_row8(rgb[k + 1], ring[(k + 1) % 3])
                 r0, r1, r2 = ring[max(k - 1, 0) % 3], ring[k % 3], ring[min(k + 1, h - 1) % 3]
             else:
                 r0, r1, r2 = g[max(k - 1, 0)], g[k], g[min(k + 1, h - 1)]
@@ -397,14 +394,14 @@ def sobel_thin(g, cutoff, thinning, out):
     ties on plateaus are real ties.  Beyond the border, b is the border's
     own (replicated), so a border pixel is never strictly above its outer
     neighbour."""
-    return _edges(g, np.zeros((1, 1, 3), np.uint8), np.zeros((3, 256), np.int32), False, cutoff, thinning, out)
+    return _edges(g, np.zeros((1, 1, 3), np.uint8), False, cutoff, thinning, out)
 
 
 @nb.njit(**_JIT)
-def sobel_thin_rgb8(rgb, lut, cutoff, thinning, out):
-    """:func:`sobel_thin` of the metrics' grey levels of uint8 RGB (Y of YIQ
-    through the tables ``lut``, :data:`Y8_LUT`), without a grey plane."""
-    return _edges(np.zeros((1, 1), np.uint8), rgb, lut, True, cutoff, thinning, out)
+def sobel_thin_rgb8(rgb, cutoff, thinning, out):
+    """:func:`sobel_thin` of the metrics' grey levels of uint8 RGB (Y of YIQ,
+    :func:`_grey_row8`), without a grey plane."""
+    return _edges(np.zeros((1, 1), np.uint8), rgb, True, cutoff, thinning, out)
 
 
 # ------------------------------------------------------------------ CLAHE

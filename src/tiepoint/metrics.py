@@ -212,7 +212,7 @@ def edge_stats(image: np.ndarray, threshold: float = 0.02) -> tuple[int, float]:
     c = _colour(image)
     if c.dtype == np.uint8 and c.ndim == 3 and c.shape[2] == 3:  # grey levels made row by row
         out = np.empty(c.shape[:2], np.uint8)
-        n = int(K.sobel_thin_rgb8(c, K.Y8_LUT, cutoff, True, out))
+        n = int(K.sobel_thin_rgb8(c, cutoff, True, out))
     else:
         g = grey8(image)
         out = np.empty(g.shape, np.uint8)

@@ -138,7 +138,7 @@ def grey8(image: np.ndarray) -> np.ndarray:
         return out
     out = np.empty(colour.shape[:2], np.uint8)
     if colour.dtype == np.uint8:
-        K.grey_plane8(np.ascontiguousarray(colour), K.Y8_LUT, out)
+        K.grey_plane8(np.ascontiguousarray(colour), out)
     else:
         K.grey_plane(np.ascontiguousarray(colour), scale, out)
     return out
