@@ -514,59 +514,65 @@ def clahe_map(src, luts, tiles_x, tiles_y, tile_w, tile_h, out):
                 _clahe_span(src[y, a:b], out[y, a:b], packed[s], xa[a:b], xa1[a:b], ya, ya1, buf)
 
 
-# ------------------------------------------------------- uint8 RGB as planes
+# ------------------------------------------------------------- uint8 RGB
 # The same arithmetic as to_float_luma, sigmoid_printed, levels8_plane,
 # apply_luma, channel_histograms, affine_clip and quantise, sample for
-# sample, on the three uint8 planes of an RGB image: contiguous planes let
-# the loops vectorise, and recomputing Y from the planes is cheaper than
-# storing and reading a float32 copy of the image.  methods/rgb8.py runs
-# pipelines with them; tests/test_pipeline.py checks that the results are
-# bit-identical to the float path.
+# sample, straight from uint8 RGB rows read as flat bytes (3 j, 3 j + 1,
+# 3 j + 2), which vectorises with interleaved loads and stores; recomputing
+# Y from the bytes is cheaper than storing and reading a float32 copy of the
+# image.  methods/rgb8.py runs pipelines with them; tests/test_pipeline.py
+# checks that the results are bit-identical to the float path.
 
 _INV255 = np.float32(1.0 / 255.0)
 
 
 @nb.njit(**_JIT)
-def luma_levels8_planes(r, g, b, with_sigmoid, out):
-    """Y of YIQ of uint8 planes (as :func:`to_float_luma` computes it),
-    optionally through the printed sigmoid (:func:`sigmoid_printed`), as 256
-    levels (:func:`levels8_plane`) into ``out``."""
-    fr, fg, fb, fo = r.reshape(-1), g.reshape(-1), b.reshape(-1), out.reshape(-1)
-    wr, wg, wb = np.float32(WR), np.float32(WG), np.float32(WB)
-    for i in range(fo.size):
-        x = (wr * (np.float32(fr[i]) * _INV255) + wg * (np.float32(fg[i]) * _INV255)
-             + wb * (np.float32(fb[i]) * _INV255))
-        if with_sigmoid:
-            x = min(max(x, _F0), _F1)
-            q = np.sqrt(x)
-            x = q / (q + (_F1 - x))
-        v = x * np.float32(255.0) + 0.5  # float64, as levels8_plane adds it
-        fo[i] = np.uint8(np.int32(min(max(v, 0.0), 255.0)))
+def _luma8(f, j):
+    """Y of YIQ of pixel j of flat uint8 RGB bytes, as :func:`to_float_luma`
+    computes it."""
+    return (np.float32(WR) * (np.float32(f[3 * j]) * _INV255) + np.float32(WG) * (np.float32(f[3 * j + 1]) * _INV255)
+            + np.float32(WB) * (np.float32(f[3 * j + 2]) * _INV255))
 
 
 @nb.njit(**_JIT)
-def luma_planes(r, g, b, out):
-    """Y of YIQ of uint8 planes as float32 (:func:`to_float_luma`'s ``y``)."""
-    fr, fg, fb, fo = r.reshape(-1), g.reshape(-1), b.reshape(-1), out.reshape(-1)
-    wr, wg, wb = np.float32(WR), np.float32(WG), np.float32(WB)
-    for i in range(fo.size):
-        fo[i] = (wr * (np.float32(fr[i]) * _INV255) + wg * (np.float32(fg[i]) * _INV255)
-                 + wb * (np.float32(fb[i]) * _INV255))
+def luma_levels8_rgb8(img, with_sigmoid, out):
+    """Y of YIQ of uint8 RGB, optionally through the printed sigmoid
+    (:func:`sigmoid_printed`), as 256 levels (:func:`levels8_plane`) into
+    ``out`` (H x W)."""
+    for i in range(img.shape[0]):
+        f = img[i].reshape(-1)
+        o = out[i]
+        for j in range(o.shape[0]):
+            x = _luma8(f, j)
+            if with_sigmoid:
+                x = min(max(x, _F0), _F1)
+                q = np.sqrt(x)
+                x = q / (q + (_F1 - x))
+            v = x * np.float32(255.0) + 0.5  # float64, as levels8_plane adds it
+            o[j] = np.uint8(np.int32(min(max(v, 0.0), 255.0)))
 
 
 @nb.njit(**_JIT)
-def _luma_row(r, g, b, y_new, new_scale, rr, gg, bb):
-    """One row of :func:`apply_luma` from uint8 planes into float rows."""
-    wr, wg, wb = np.float32(WR), np.float32(WG), np.float32(WB)
+def luma_rgb8(img, out):
+    """Y of YIQ of uint8 RGB as float32 (:func:`to_float_luma`'s ``y``)."""
+    for i in range(img.shape[0]):
+        f = img[i].reshape(-1)
+        o = out[i]
+        for j in range(o.shape[0]):
+            o[j] = _luma8(f, j)
+
+
+@nb.njit(**_JIT)
+def _luma_row(f, y_new, new_scale, rows):
+    """One row of :func:`apply_luma` from flat uint8 RGB bytes into the float
+    rows ``rows`` (3 x W)."""
+    rr, gg, bb = rows[0], rows[1], rows[2]
     over = False
     for j in range(rr.shape[0]):
-        fr = np.float32(r[j]) * _INV255
-        fg = np.float32(g[j]) * _INV255
-        fb = np.float32(b[j]) * _INV255
-        d = np.float32(y_new[j]) * new_scale - (wr * fr + wg * fg + wb * fb)
-        fr = max(fr + CR * d, _F0)
-        fg = max(fg + CG * d, _F0)
-        fb = max(fb + CB * d, _F0)
+        d = np.float32(y_new[j]) * new_scale - _luma8(f, j)
+        fr = max(np.float32(f[3 * j]) * _INV255 + CR * d, _F0)
+        fg = max(np.float32(f[3 * j + 1]) * _INV255 + CG * d, _F0)
+        fb = max(np.float32(f[3 * j + 2]) * _INV255 + CB * d, _F0)
         rr[j] = fr
         gg[j] = fg
         bb[j] = fb
@@ -591,47 +597,49 @@ def _bins_row(v, nbins, out):
 
 
 @nb.njit(**_JIT)
-def luma_histograms_planes(r, g, b, y_new, new_scale, nbins):
+def luma_histograms_rgb8(img, y_new, new_scale, nbins):
     """Histograms (``nbins`` bins over [0, 1], as :func:`channel_histograms`)
-    of the R, G and B that :func:`apply_luma` gives from uint8 planes and the
+    of the R, G and B that :func:`apply_luma` gives from uint8 RGB and the
     new luminance ``y_new`` (times ``new_scale``): 3 x nbins, int64."""
-    h, w = r.shape
+    h, w, _ = img.shape
     hist = np.zeros((3, nbins), np.int64)
     rows = np.empty((3, w), np.float32)
-    bins = np.empty((3, w), np.uint16)
+    bins = np.empty(w, np.uint16)
     for i in range(h):
-        _luma_row(r[i], g[i], b[i], y_new[i], new_scale, rows[0], rows[1], rows[2])
+        _luma_row(img[i].reshape(-1), y_new[i], new_scale, rows)
         for c in range(3):
-            _bins_row(rows[c], nbins, bins[c])
+            _bins_row(rows[c], nbins, bins)
             hc = hist[c]
-            bc = bins[c]
             for j in range(w):
-                hc[np.uintp(bc[j])] += 1
+                hc[np.uintp(bins[j])] += 1
     return hist
 
 
 @nb.njit(**_JIT)
-def luma_emit_planes(r, g, b, y_new, new_scale, lo, gain, stretch, out_r, out_g, out_b):
-    """The R, G and B of :func:`apply_luma` from uint8 planes, then (with
+def luma_emit_rgb8(img, y_new, new_scale, lo, gain, stretch, out):
+    """The R, G and B of :func:`apply_luma` from uint8 RGB, then (with
     ``stretch``) :func:`affine_clip` by ``lo`` and ``gain``, quantised as
-    :func:`quantise` does, into three uint8 planes (which may be the input
-    planes: each row is read before it is written)."""
-    h, w = r.shape
+    :func:`quantise` does, into the uint8 RGB image ``out`` (which may be
+    ``img``: each row is read before it is written)."""
+    h, w, _ = img.shape
     rows = np.empty((3, w), np.float32)
     for i in range(h):
-        _luma_row(r[i], g[i], b[i], y_new[i], new_scale, rows[0], rows[1], rows[2])
-        _emit_row(rows[0], lo, gain, stretch, out_r[i])
-        _emit_row(rows[1], lo, gain, stretch, out_g[i])
-        _emit_row(rows[2], lo, gain, stretch, out_b[i])
+        _luma_row(img[i].reshape(-1), y_new[i], new_scale, rows)
+        o = out[i].reshape(-1)
+        r0, r1, r2 = rows[0], rows[1], rows[2]
+        if stretch:
+            for j in range(w):
+                o[3 * j] = _quantise8(min(max((r0[j] - lo) * gain, _F0), _F1))
+                o[3 * j + 1] = _quantise8(min(max((r1[j] - lo) * gain, _F0), _F1))
+                o[3 * j + 2] = _quantise8(min(max((r2[j] - lo) * gain, _F0), _F1))
+        else:
+            for j in range(w):
+                o[3 * j] = _quantise8(r0[j])
+                o[3 * j + 1] = _quantise8(r1[j])
+                o[3 * j + 2] = _quantise8(r2[j])
 
 
 @nb.njit(**_JIT)
-def _emit_row(v, lo, gain, stretch, out):
-    # x in [0, 1] here, so quantise's clip is a no-op; one loop per case keeps each simple
-    if stretch:
-        for j in range(v.shape[0]):
-            x = min(max((v[j] - lo) * gain, _F0), _F1)
-            out[j] = np.uint8(np.int32(np.float64(x) * 255.0 + 0.5))
-    else:
-        for j in range(v.shape[0]):
-            out[j] = np.uint8(np.int32(np.float64(v[j]) * 255.0 + 0.5))
+def _quantise8(x):
+    """:func:`quantise` of one sample already in [0, 1] (its clip is a no-op)."""
+    return np.uint8(np.int32(np.float64(x) * 255.0 + 0.5))
