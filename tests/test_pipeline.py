@@ -49,12 +49,12 @@ def test_deterministic_and_input_untouched(natural, method):
     assert np.array_equal(natural, before)
 
 
-PLANAR = ["proposed", "amce", "clahe", "he", "clahe stretch=true", "sigmoid, autocontrast",
+RGB8_PIPELINES = ["proposed", "amce", "clahe", "he", "clahe stretch=true", "sigmoid, autocontrast",
           "gamma g=0.5, clahe, autocontrast low=0 high=100", "sigmoid form=logit k=2, he",
           "he, autocontrast low=2 high=98", "stretch low=1 high=99, sigmoid"]
 
 
-def _planar_inputs(natural):
+def _rgb8_inputs(natural):
     rng = np.random.default_rng(3)
     vivid = rng.integers(0, 256, (64, 80, 3)).astype(np.uint8)
     vivid[:20, :30] = (250, 245, 10)  # saturated and bright: brightening Y pushes R and G past 1
@@ -65,14 +65,15 @@ def _planar_inputs(natural):
     return [natural, vivid, rgba] + odd
 
 
-@pytest.mark.parametrize("method", PLANAR)
-def test_planar_uint8_path_gives_the_float_paths_bytes(natural, method, monkeypatch):
-    """uint8 RGB pipelines of luminance steps and an auto-contrast run on
-    planes (methods/rgb8.py); the float path is the reference, byte for byte."""
+@pytest.mark.parametrize("method", RGB8_PIPELINES)
+def test_uint8_rgb_path_gives_the_float_paths_bytes(natural, method, monkeypatch):
+    """uint8 RGB pipelines of luminance steps, an auto-contrast and a final
+    bilateral filter run in the image's own bytes (methods/rgb8.py); the
+    float path is the reference, byte for byte."""
     from tiepoint.methods import rgb8
     from tiepoint.methods.pipeline import resolve as _resolve
 
-    images = _planar_inputs(natural)
+    images = _rgb8_inputs(natural)
     calls = [c for c in _resolve(method) if c.step.name != "bilateral"]
     assert rgb8.applies(images[0], calls)
     fast = [enhance(im, method) for im in images]

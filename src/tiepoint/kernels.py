@@ -64,24 +64,38 @@ def apply_luma(rgb, y_old, y_new, new_scale):
 
 
 @nb.njit(**_JIT)
+def _level8(x, scale):
+    """``round_half_up(x * scale)`` clipped to 0-255 (the half added in
+    float64)."""
+    v = x * scale + 0.5
+    return np.uint8(np.int32(min(max(v, 0.0), 255.0)))
+
+
+@nb.njit(**_JIT)
 def levels8_plane(y, scale, out):
-    """``round_half_up(y * scale)`` clipped to 0-255, into uint8 ``out``."""
+    """:func:`_level8` of every sample of ``y`` into uint8 ``out``."""
     fy = y.reshape(-1)
     fo = out.reshape(-1)
     for i in range(fy.size):
-        v = fy[i] * scale + 0.5
-        fo[i] = 0 if v < 0.0 else (255 if v >= 255.0 else np.uint8(v))
+        fo[i] = _level8(fy[i], scale)
+
+
+@nb.njit(**_JIT)
+def _sigmoid1(x):
+    """``S(x) = sqrt(x) / (sqrt(x) + 1 - x)`` of x clipped to [0, 1] (first
+    paper, Eq. 2 as printed)."""
+    x = min(max(x, np.float32(0.0)), np.float32(1.0))
+    r = np.sqrt(x)
+    return r / (r + (np.float32(1.0) - x))
 
 
 @nb.njit(**_JIT)
 def sigmoid_printed(y, out):
-    """``S(x) = sqrt(x) / (sqrt(x) + 1 - x)`` (first paper, Eq. 2 as printed)."""
+    """:func:`_sigmoid1` of every sample of ``y``."""
     fy = y.reshape(-1)
     fo = out.reshape(-1)
     for i in range(fy.size):
-        x = min(max(fy[i], np.float32(0.0)), np.float32(1.0))
-        r = np.sqrt(x)
-        fo[i] = r / (r + (np.float32(1.0) - x))
+        fo[i] = _sigmoid1(fy[i])
 
 
 @nb.njit(**_JIT)
@@ -155,17 +169,24 @@ def colour_stats(img, scale):
 # The products are narrowed to 32 bits on purpose (a row segment of
 # _SEGMENT pixels cannot overflow them), so that the loops vectorise eight
 # lanes wide; the totals are int64.
-_SEGMENT = 8192  # 8192 x 3 x 255^2 < 2^31
+_SEGMENT = 8192  # 8192 x 3 x 255^2 < 2^31: a segment's sums fit in int32
+
+
+@nb.njit(**_JIT)
+def _grey8(r, g, b):
+    """The metrics' grey level of one uint8 RGB pixel:
+    ``(298936 R + 587043 G + 114021 B + 500000) // 10^6``, Y of YIQ rounded
+    half up, in uint32 (the largest sum, 2.555e8, fits)."""
+    x = np.uint32(np.uint32(r) * np.uint32(IWR) + np.uint32(g) * np.uint32(IWG)
+                  + np.uint32(b) * np.uint32(IWB) + np.uint32(500000))
+    return np.uint8(x // np.uint32(1000000))
 
 
 @nb.njit(**_JIT)
 def _grey_levels_row(r, g, b, out):
-    """``(298936 R + 587043 G + 114021 B + 500000) // 10^6`` (Y of YIQ
-    rounded half up) in uint32: the largest sum, 2.555e8, fits."""
+    """:func:`_grey8` of a row segment of uint8 planes."""
     for j in range(r.shape[0]):
-        x = np.uint32(np.uint32(r[j]) * np.uint32(IWR) + np.uint32(g[j]) * np.uint32(IWG)
-                      + np.uint32(b[j]) * np.uint32(IWB) + np.uint32(500000))
-        out[j] = np.uint8(x // np.uint32(1000000))
+        out[j] = _grey8(r[j], g[j], b[j])
 
 
 @nb.njit(**_JIT)
@@ -195,13 +216,13 @@ def _moments_row(r, g, b, m):
 
 
 @nb.njit(**_JIT)
-def _ssd_row(r, g, b, r2, g2, b2):
+def _ssd_segment(a, b):
+    """Sum of squared differences of two 1-D uint8 segments of at most
+    3 x _SEGMENT samples, in 32-bit lanes."""
     s = np.int32(0)
-    for j in range(r.shape[0]):
-        d0 = np.int32(r[j]) - np.int32(r2[j])
-        d1 = np.int32(g[j]) - np.int32(g2[j])
-        d2 = np.int32(b[j]) - np.int32(b2[j])
-        s = np.int32(s + np.int32(d0 * d0 + d1 * d1 + d2 * d2))
+    for j in range(a.shape[0]):
+        d = np.int32(a[j]) - np.int32(b[j])
+        s = np.int32(s + np.int32(d * d))
     return np.int64(s)
 
 
@@ -238,38 +259,35 @@ def colour_stats_planes8(r, g, b, sub, m, levels):
 @nb.njit(**_JIT)
 def ssd_planes8(r, g, b, r2, g2, b2):
     """Exact sum of squared differences of two blocks of uint8 planes."""
-    h, w = r.shape
     s = 0
-    for i in range(h):
-        for j0 in range(0, w, _SEGMENT):
-            j1 = min(j0 + _SEGMENT, w)
-            s += _ssd_row(r[i, j0:j1], g[i, j0:j1], b[i, j0:j1], r2[i, j0:j1], g2[i, j0:j1], b2[i, j0:j1])
+    for p, q in ((r, r2), (g, g2), (b, b2)):
+        for i in range(p.shape[0]):
+            s += sum_sq_diff8(p[i], q[i])
     return s
 
 
 @nb.njit(**_JIT)
 def sum_sq_diff8(a, b):
-    """Exact sum of squared differences of two uint8 arrays."""
+    """Exact sum of squared differences of two same-shape contiguous uint8
+    arrays, segment by segment (:func:`_ssd_segment`)."""
     fa = a.reshape(-1)
     fb = b.reshape(-1)
+    step = 3 * _SEGMENT
     s = 0
-    for i in range(fa.size):
-        d = np.int64(fa[i]) - np.int64(fb[i])
-        s += d * d
+    for j0 in range(0, fa.shape[0], step):
+        s += _ssd_segment(fa[j0:j0 + step], fb[j0:j0 + step])
     return s
 
 
 @nb.njit(**_JIT)
 def _grey_row8(row, out):
-    """Grey levels of one row of uint8 RGB (W x 3) by the formula of
-    :func:`_grey_levels_row`.  Indexing the row as flat bytes (``3 j``,
-    ``3 j + 1``, ``3 j + 2``) lets the loop vectorise with interleaved
-    loads; the same reads as ``row[j, c]`` do not, and table lookups cannot."""
+    """:func:`_grey8` of one row of uint8 RGB (W x 3).  Indexing the row as
+    flat bytes (``3 j``, ``3 j + 1``, ``3 j + 2``) lets the loop vectorise
+    with interleaved loads; the same reads as ``row[j, c]`` do not, and
+    table lookups cannot."""
     flat = row.reshape(-1)
     for j in range(out.shape[0]):
-        x = np.uint32(np.uint32(flat[3 * j]) * np.uint32(IWR) + np.uint32(flat[3 * j + 1]) * np.uint32(IWG)
-                      + np.uint32(flat[3 * j + 2]) * np.uint32(IWB) + np.uint32(500000))
-        out[j] = np.uint8(x // np.uint32(1000000))
+        out[j] = _grey8(flat[3 * j], flat[3 * j + 1], flat[3 * j + 2])
 
 
 @nb.njit(**_JIT)
@@ -544,12 +562,7 @@ def luma_levels8_rgb8(img, with_sigmoid, out):
         o = out[i]
         for j in range(o.shape[0]):
             x = _luma8(f, j)
-            if with_sigmoid:
-                x = min(max(x, _F0), _F1)
-                q = np.sqrt(x)
-                x = q / (q + (_F1 - x))
-            v = x * np.float32(255.0) + 0.5  # float64, as levels8_plane adds it
-            o[j] = np.uint8(np.int32(min(max(v, 0.0), 255.0)))
+            o[j] = _level8(_sigmoid1(x) if with_sigmoid else x, np.float32(255.0))
 
 
 @nb.njit(**_JIT)

@@ -19,11 +19,12 @@ ROWS = (
     ("reprojection_error", "Mean reprojection error (px)", "{:.3f}"),
 )
 
+#: The dense rows of tables.md and of the HTML report: key, label, decimals.
 DENSE_ROWS = (
-    ("dense_points", "Dense points", "{:.0f}"),
-    ("mesh_vertices", "Poisson mesh vertices", "{:.0f}"),
-    ("mesh_faces", "Poisson mesh faces", "{:.0f}"),
-    ("dense_seconds", "Dense stage time (s)", "{:.1f}"),
+    ("dense_points", "Dense points", 0),
+    ("mesh_vertices", "Poisson mesh vertices", 0),
+    ("mesh_faces", "Poisson mesh faces", 0),
+    ("dense_seconds", "Dense stage time (s)", 1),
 )
 
 
@@ -72,8 +73,8 @@ def tables_markdown(doc: dict[str, Any]) -> str:
             lines.append(f"| {label} | " + " | ".join(acc(r, k, "{:.3f}") for r in vs) + " |")
         lines.append("| DEM resolution (cm/px) | " + " | ".join(acc(r, "dsm_resolution_cm", "{:.1f}") for r in vs) + " |")
     if any("dense_points" in r for r in vs):
-        for key, label, fmt in DENSE_ROWS:
-            lines.append(f"| {label} | " + " | ".join(_fmt(r.get(key), fmt) for r in vs) + " |")
+        for key, label, digits in DENSE_ROWS:
+            lines.append(f"| {label} | " + " | ".join(_fmt(r.get(key), f"{{:.{digits}f}}") for r in vs) + " |")
     lines.append("| SIFT peak threshold | " + " | ".join(f"{r['peak_threshold']:.5g}" for r in vs) + " |")
     lines.append("| COLMAP time (s) | " + " | ".join(f"{r['colmap_seconds']:.1f}" for r in vs) + " |")
     lines += ["", "## Models (second paper, Tables 2 and 3)", "",

@@ -134,18 +134,18 @@ def run(image: np.ndarray, pipeline: Pipeline) -> np.ndarray:
     once; when the last step is the bilateral filter and the image is 8-bit,
     the filter runs on the quantised image (OpenCV's 8-bit kernel).  A uint8
     RGB image whose pipeline is luminance steps and at most an auto-contrast
-    takes the planar path of ``rgb8.py``, which gives the same bytes.
+    (then perhaps that filter) takes ``rgb8.py``, which works in the image's
+    own bytes and gives the same ones.
     """
     check_image(image)
     colour, alpha = split_alpha(image)
     calls = list(pipeline)
-    last8 = None
+    last8 = None  # the parameters of a final bilateral filter on the quantised 8-bit image
     if (colour.dtype == np.uint8 and calls and calls[-1].step.name == "bilateral"
             and calls[-1].step.domain_for(calls[-1].values) != LUMA):
-        last8 = calls.pop()
+        last8 = {k: v for k, v in calls.pop().values.items() if k != "on"}
     if rgb8.applies(colour, calls):
-        out = rgb8.run(colour, calls, None if last8 is None else
-                       {k: v for k, v in last8.values.items() if k != "on"})
+        out = rgb8.run(colour, calls, last8)  # the filter included
         last8 = None
     elif colour.ndim == 2 or colour.shape[2] == 1:
         f = to_float(colour)
@@ -174,7 +174,7 @@ def run(image: np.ndarray, pipeline: Pipeline) -> np.ndarray:
             _put_luma(f, y_old, y)
         out = _quantise(f, colour.dtype)
     if last8 is not None:
-        out = bilateral8(out, **{k: v for k, v in last8.values.items() if k != "on"})
+        out = bilateral8(out, **last8)
     if len(colour.shape) == 3 and out.ndim == 2:
         out = out[..., None]
     return merge_alpha(out, alpha)

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 import pycolmap
 
+from ..experiment.results import DENSE_ROWS
 from ..io.colmap_arrays import load_points
 from ..io.images import ImageError, read_image, write_atomic
 from ..methods.colour import grey8
@@ -55,8 +56,6 @@ MEASURES = (("images", "Images", 0), ("keypoints", "Keypoints per image", 0), ("
             ("models", "Separate models", 0), ("registered", "Registered images", 0), ("points3D", "3D points", 0),
             ("observations", "Tie points", 0), ("track_length", "Mean track length", 2),
             ("reprojection_error", "Mean reprojection error (px)", 3))
-DENSE = (("dense_points", "Dense points", 0), ("mesh_vertices", "Poisson mesh vertices", 0),
-         ("mesh_faces", "Poisson mesh faces", 0), ("dense_seconds", "Dense stage time (s)", 1))
 QUALITY = (("entropy", "E"), ("sd", "SD"), ("psnr", "PSNR"), ("ambe", "AMBE"), ("fuzziness", "γ"),
            ("colorfulness", "CM"), ("cef", "CEF"), ("edge_count", "Sobel edges"))
 
@@ -117,7 +116,7 @@ def _reconstruction_table(vs: list[dict[str, Any]], winners: dict[str, list[str]
             cells = "".join(_cell((v.get("pose") or {}).get(key), digits) for v in vs)
             rows.append(f"<tr><th>{label}</th>{cells}</tr>")
     if any("dense_points" in v for v in vs):
-        for key, label, digits in DENSE:
+        for key, label, digits in DENSE_ROWS:
             cells = "".join(_cell(v.get(key), digits, key == "dense_points" and v["name"] in winners.get(key, []))
                             .replace("<td ", f'<td data-variant="{_esc(v["name"])}" data-key="{key}" ', 1)
                             for v in vs)
