@@ -35,11 +35,14 @@ def main(argv: list[str]) -> None:
     ap.add_argument("--threads", default="1,2")
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--label", default="")
+    ap.add_argument("--camera-model", default=R.DEFAULT_CAMERA_MODEL, choices=R.CAMERA_MODELS,
+                    help="COLMAP camera model (default: Tiepoint's, RADIAL; the figures before 17 December 2026 "
+                         "used SIMPLE_RADIAL)")
     a = ap.parse_args(argv)
     pycolmap.logging.minloglevel = 2
     images, work = Path(a.images), Path(a.workdir)
     names = [str(p.relative_to(images)) for p in list_images(images)]
-    sfm = R.SfmOptions(max_image_size=a.max_image_size)
+    sfm = R.SfmOptions(max_image_size=a.max_image_size, camera_model=a.camera_model)
     db = work / "database.db"
     if not db.exists():
         t = time.perf_counter()

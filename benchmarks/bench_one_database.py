@@ -17,12 +17,11 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 from tiepoint.experiment.compare import Experiment, ExperimentOptions  # tiepoint first: zlib before pycolmap
 from tiepoint.experiment.synthetic import SurveySpec, make_survey, open_survey, survey_problem
-from tiepoint.sfm.reconstruct import SfmOptions
+from tiepoint.sfm.reconstruct import CAMERA_MODELS, DEFAULT_CAMERA_MODEL, SfmOptions
 
 import pycolmap  # noqa: E402
 
@@ -32,6 +31,9 @@ def main(argv: list[str]) -> None:
     ap.add_argument("images", type=int)
     ap.add_argument("workdir")
     ap.add_argument("--mappers", default="incremental,global")
+    ap.add_argument("--camera-model", default=DEFAULT_CAMERA_MODEL, choices=CAMERA_MODELS,
+                    help="COLMAP camera model (default: Tiepoint's, RADIAL; the figures before 17 December 2026 "
+                         "used SIMPLE_RADIAL)")
     a = ap.parse_args(argv)
     pycolmap.logging.minloglevel = 2
     work = Path(a.workdir)
@@ -43,7 +45,7 @@ def main(argv: list[str]) -> None:
     ws = work / f"ws-{a.images}-one"
     for mapper in a.mappers.split(","):
         opts = ExperimentOptions(methods=[], thresholds=[], reference_model=survey.truth, quality=False,
-                                 georeference=False, jobs=1, sfm=replace(SfmOptions(), mapper=mapper))
+                                 georeference=False, jobs=1, sfm=SfmOptions(mapper=mapper, camera_model=a.camera_model))
         t = time.perf_counter()
         doc = Experiment(survey.dark, ws, opts, log=lambda m: None).run(command=f"bench_one_database {mapper}")
         wall = time.perf_counter() - t

@@ -20,14 +20,13 @@ import math
 import resource
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from tiepoint.experiment.compare import Experiment, ExperimentOptions  # tiepoint first: zlib before pycolmap
 from tiepoint.experiment.synthetic import SurveySpec, make_survey, open_survey, survey_problem
-from tiepoint.sfm.reconstruct import SfmOptions
+from tiepoint.sfm.reconstruct import CAMERA_MODELS, DEFAULT_CAMERA_MODEL, SfmOptions
 
 import pycolmap  # noqa: E402
 
@@ -47,6 +46,9 @@ def main(argv: list[str]) -> None:
     ap.add_argument("--images", default="50,100,200,400,800")
     ap.add_argument("--mappers", default="global,incremental")
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--camera-model", default=DEFAULT_CAMERA_MODEL, choices=CAMERA_MODELS,
+                    help="COLMAP camera model (default: Tiepoint's, RADIAL; the figures before 17 December 2026 "
+                         "used SIMPLE_RADIAL)")
     a = ap.parse_args(argv)
     pycolmap.logging.minloglevel = 2
     work = Path(a.workdir)
@@ -61,7 +63,7 @@ def main(argv: list[str]) -> None:
             ws = work / f"ws-{n}-{mapper}"
             opts = ExperimentOptions(methods=["clahe"], thresholds=[0.002], reference_model=survey.truth,
                                      quality=False, georeference=False, jobs=a.jobs,
-                                     sfm=replace(SfmOptions(), mapper=mapper))
+                                     sfm=SfmOptions(mapper=mapper, camera_model=a.camera_model))
             t = time.perf_counter()
             doc = Experiment(survey.dark, ws, opts, log=lambda m: None).run(command=f"bench_scale {n} {mapper}")
             wall = time.perf_counter() - t

@@ -24,7 +24,7 @@ from pathlib import Path
 from tiepoint.experiment.compare import Experiment, ExperimentOptions  # tiepoint first: it loads zlib before pycolmap
 from tiepoint.experiment.results import rank_key
 from tiepoint.experiment.tune import TuneOptions, spearman, tune
-from tiepoint.sfm.reconstruct import SfmOptions
+from tiepoint.sfm.reconstruct import CAMERA_MODELS, DEFAULT_CAMERA_MODEL, SfmOptions
 from tiepoint.sfm.workspace import write_json
 
 import pycolmap  # noqa: E402
@@ -47,6 +47,9 @@ def main(argv: list[str]) -> None:
     ap.add_argument("--patch", type=int, default=8)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--label", default="")
+    ap.add_argument("--camera-model", default=DEFAULT_CAMERA_MODEL, choices=CAMERA_MODELS,
+                    help="COLMAP camera model (default: Tiepoint's, RADIAL; the figures before 17 December 2026 "
+                         "used SIMPLE_RADIAL)")
     a = ap.parse_args(argv)
     pycolmap.logging.minloglevel = 2
     work = Path(a.workdir)
@@ -54,7 +57,7 @@ def main(argv: list[str]) -> None:
     tunes, tune_cpu = {}, {}
     for s in seeds:
         opts = TuneOptions(candidates=a.candidates, sample=a.sample, patch=a.patch, jobs=a.jobs,
-                           sfm=SfmOptions(max_image_size=a.max_image_size, seed=s))
+                           sfm=SfmOptions(max_image_size=a.max_image_size, seed=s, camera_model=a.camera_model))
         c = cpu()
         tunes[s] = tune(a.images, work / f"tune-seed{s}", opts, log=lambda m: None)
         tune_cpu[s] = cpu() - c
@@ -64,7 +67,8 @@ def main(argv: list[str]) -> None:
     t, c = time.perf_counter(), cpu()
     full = Experiment(a.images, work / "full", ExperimentOptions(
         candidates=cands, methods=[], thresholds=[], quality=False, georeference=False, jobs=a.jobs,
-        sfm=SfmOptions(max_image_size=a.max_image_size, seed=seeds[0]))).run(command="validate_tune")
+        sfm=SfmOptions(max_image_size=a.max_image_size, seed=seeds[0], camera_model=a.camera_model))
+    ).run(command="validate_tune")
     full_seconds, full_cpu = time.perf_counter() - t, cpu() - c
     if full.get("timing", {}).get("resumed"):
         full_seconds = full["timing"]["wall_seconds"]

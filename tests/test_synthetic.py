@@ -171,6 +171,9 @@ def test_gps_in_exif_and_gcp_list_in_utm(tmp_path):
     database = pycolmap.Database.open(db)
     try:
         assert database.num_pose_priors() == 4
+        # the default camera model is RADIAL (f, cx, cy, k1, k2), one camera for the survey
+        cameras = database.read_all_cameras()
+        assert [(c.model.name, len(c.params)) for c in cameras] == [("RADIAL", 5)]
     finally:
         database.close()
     assert R.has_gps(db)

@@ -390,13 +390,18 @@ def _experiment_options(args: argparse.Namespace):
 
 
 def _add_sfm_options(p: argparse.ArgumentParser) -> None:
-    from .sfm.reconstruct import CAMERA_MODELS, COLMAP_PEAK_THRESHOLD, GLOBAL_FROM, MAPPERS, MATCHERS
+    from .sfm.reconstruct import (CAMERA_MODELS, COLMAP_PEAK_THRESHOLD, DEFAULT_CAMERA_MODEL, GLOBAL_FROM, MAPPERS,
+                                  MATCHERS)
 
     g = p.add_argument_group("reconstruction (pycolmap, the same for every variant)")
-    g.add_argument("--camera-model", default="SIMPLE_RADIAL", choices=CAMERA_MODELS,
-                   help="COLMAP camera model; SIMPLE_RADIAL_FISHEYE for wide action cameras")
+    g.add_argument("--camera-model", default=DEFAULT_CAMERA_MODEL, choices=CAMERA_MODELS,
+                   help="COLMAP camera model (RADIAL: focal length, principal point, k1 and k2); SIMPLE_RADIAL "
+                        "(k1 only) was the default before 17 December 2026; SIMPLE_RADIAL_FISHEYE for wide action "
+                        "cameras")
     g.add_argument("--camera-per-image", action="store_true", help="one camera per image instead of one for all")
-    g.add_argument("--camera-params", help="known intrinsics as COLMAP's list, e.g. 'f,cx,cy,k' (default: estimated)")
+    g.add_argument("--camera-params",
+                   help="known intrinsics as COLMAP's list for the camera model, e.g. 'f,cx,cy,k1,k2' for RADIAL "
+                        "(default: estimated)")
     g.add_argument("--max-image-size", type=COUNT, default=3200, help="longest side for feature extraction")
     g.add_argument("--max-features", type=COUNT, default=8192, help="SIFT features per image")
     g.add_argument("--peak-threshold", type=POSITIVE_FLOAT, default=COLMAP_PEAK_THRESHOLD,

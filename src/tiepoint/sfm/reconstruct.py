@@ -23,6 +23,13 @@ from ..io.colmap_arrays import model_problem
 COLMAP_PEAK_THRESHOLD = 0.02 / 3  # COLMAP's SIFT default, 0.00667
 CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "OPENCV_FISHEYE",
                  "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE", "FULL_OPENCV")
+#: the camera model of every reconstruction unless ``--camera-model`` says otherwise.  RADIAL (f, cx, cy,
+#: k1, k2) rather than COLMAP's SIMPLE_RADIAL (k1 only): on the rendered survey through a two-term lens
+#: the check points' height error fell from 69 cm to 3-5 cm, on copr the check accuracy was the same
+#: with a lower reprojection error, and on the five lom scenes it registered as many images with as many
+#: points (docs/georeferencing.md#choosing-the-camera-model).  Survey software models k2 too: OpenSfM's
+#: perspective camera has k1 and k2, and OpenDroneMap's automatic lens prefers Brown's model.
+DEFAULT_CAMERA_MODEL = "RADIAL"
 MATCHERS = ("auto", "exhaustive", "sequential", "spatial", "retrieval")
 MAPPERS = ("auto", "incremental", "global", "hierarchical")
 #: ``mapper="auto"`` maps this many images or more with the global mapper: the two cost the same up to
@@ -35,7 +42,7 @@ class SfmOptions:
     """What a photogrammetrist sets for one reconstruction.
 
     ``camera_params`` fixes known intrinsics (COLMAP's comma list for the
-    model, for example ``"f,cx,cy,k"`` for SIMPLE_RADIAL); empty lets COLMAP
+    model, for example ``"f,cx,cy,k1,k2"`` for RADIAL); empty lets COLMAP
     start from EXIF or 1.2 x the longer side.
 
     ``threads`` is per COLMAP call.  One thread (the default) gives
@@ -45,7 +52,7 @@ class SfmOptions:
     experiment runs variants in parallel processes instead.
     """
 
-    camera_model: str = "SIMPLE_RADIAL"
+    camera_model: str = DEFAULT_CAMERA_MODEL
     single_camera: bool = True
     camera_params: str = ""
     max_image_size: int = 3200
