@@ -20,8 +20,8 @@ noise tiles of coprime sizes), so memory stays that of one image at any
 block size.  ``auto`` takes the raster while it has at most
 ``RASTER_MAX_CELLS`` cells.
 
-Optional: a real lens (COLMAP ``SIMPLE_RADIAL`` ``k1`` or ``RADIAL`` ``k1,
-k2``; each pixel's ray is COLMAP's own undistortion of that pixel, so the
+Optional: a real lens (COLMAP's ``RADIAL`` ``k1, k2``; with ``k2 = 0`` it
+is ``SIMPLE_RADIAL``'s one-term lens; each pixel's ray is COLMAP's own undistortion of that pixel, so the
 true camera projects exactly what the image shows), and a real place: with
 ``crs`` (a projected CRS in metres, e.g. ``EPSG:32632``) the block's local
 frame sits at ``origin`` in it, every image carries GPS latitude, longitude
@@ -154,14 +154,14 @@ class SurveySpec:
         return self.focal_35mm * math.hypot(self.width, self.height) / math.hypot(36.0, 24.0)
 
     def camera(self, scale: int = 1) -> pycolmap.Camera:
-        """The true camera (``scale`` times the pixels, same lens):
-        SIMPLE_RADIAL f, cx, cy, k1, or RADIAL with ``k2``."""
+        """The true camera (``scale`` times the pixels, same lens): RADIAL
+        f, cx, cy, k1, k2 (k2 = 0 for a one-term lens), the model Tiepoint
+        reconstructs with by default, so that the truth can stand in for a
+        reconstruction of the survey's databases (``triangulate_points``
+        requires the same camera model)."""
         f, cx, cy = self.focal_px * scale, self.width * scale / 2, self.height * scale / 2
-        if self.k2:
-            return pycolmap.Camera(model="RADIAL", width=self.width * scale, height=self.height * scale,
-                                   params=[f, cx, cy, self.k1, self.k2])
-        return pycolmap.Camera(model="SIMPLE_RADIAL", width=self.width * scale, height=self.height * scale,
-                               params=[f, cx, cy, self.k1])
+        return pycolmap.Camera(model="RADIAL", width=self.width * scale, height=self.height * scale,
+                               params=[f, cx, cy, self.k1, self.k2])
 
 
 def _crs(text: str):
