@@ -54,14 +54,15 @@ def _observations(root, margin=16):
 
 def test_default_rendering_is_the_earlier_versions_byte_for_byte(tmp_path):
     # hashes of the survey as the renderer before the procedural terrain, the lens and GPS wrote it
-    # (same OpenCV and NumPy rounding assumed: other builds may differ in the last bit of a pixel)
+    # (same OpenCV and NumPy rounding assumed: other builds may differ in the last bit of a pixel);
+    # but for the true camera, written as RADIAL (k2 = 0) since 17 December 2026 instead of SIMPLE_RADIAL
     make_survey(tmp_path, SurveySpec(cols=2, rows=2, width=160, height=120, altitude=20.0, targets=4, seed=3))
     want = {"bright/IMG_0001.jpg": "fe531ed888a359c670785eaa5dae48a609cef6426888c837bdf3010f68ac2e21",
             "dark/IMG_0004.jpg": "0495fa9f4c7a997056b20fffb87afe1b2717b768f8c0796d490b7c7c74b27125",
             "gcp_list.txt": "abad68fc8183c2d8e1b3fab75f8f863e1854167b46cfa1da5769c8c7db28c0fd",
             "terrain.npz": "2e05928c31a8abd819b84f28b7ec917c2a58271571e81b099d82effc0aa21954",
             "truth/images.bin": "5b98bf06eda33367f13d4a1bb7e87643d792313225465e8e415971ad492f31ce",
-            "truth/cameras.bin": "0dd80f89174d3b236e82c13407eff4a2a4f65e3e354f2ad7c20ebf695610e9a8"}
+            "truth/cameras.bin": "576b6849284cf42d215f238a041c5c2a0c4ca5b963f9c21e6b72d815541df4fa"}
     got = {rel: hashlib.sha256((tmp_path / rel).read_bytes()).hexdigest() for rel in want}
     assert got == want
 
@@ -131,7 +132,7 @@ def test_true_camera_projects_each_target_where_the_image_shows_it(tmp_path, ter
     s = make_survey(tmp_path, SurveySpec(terrain=terrain, k1=k1, k2=k2, **TINY))
     truth = pycolmap.Reconstruction(s.truth)
     cam = truth.camera(1)
-    assert cam.model.name == ("RADIAL" if k2 else "SIMPLE_RADIAL")
+    assert cam.model.name == "RADIAL" and len(cam.params) == 5  # k2 = 0 for a one-term lens
     errors, pinhole_shift = [], []
     for t, o in _observations(s.root):
         im = truth.find_image_with_name(o.image)
@@ -339,3 +340,11 @@ def test_demo_second_run_reuses_rendering_and_stages(tmp_path, capsys):
     assert doc["timing"]["resumed"] is True  # no stage of the experiment ran again
     assert second_seconds < first_seconds / 2
     assert os.path.isfile(tmp_path / "experiment" / "report.html")
+    # the camera model is an option of the demo too (RADIAL by default); another one redoes the features
+    assert doc["options"]["sfm"]["camera_model"] == "RADIAL"
+    assert main(args + ["--camera-model", "SIMPLE_RADIAL"]) == 0
+    capsys.readouterr()
+    doc = json.loads((tmp_path / "experiment" / "results.json").read_text())
+    assert doc["options"]["sfm"]["camera_model"] == "SIMPLE_RADIAL" and "resumed" not in doc["timing"]
+    model = pycolmap.Reconstruction(next((tmp_path / "experiment" / "variants" / "original" / "sparse").glob("*/0")))
+    assert {c.model.name for c in model.cameras.values()} == {"SIMPLE_RADIAL"}

@@ -765,7 +765,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         dense = DenseOptions(poisson_depth=9)  # the renders are 640 x 480: depth 9 resolves their cells
     opts = ExperimentOptions(methods=["clahe", "proposed"], reference_images=survey.bright,
                              reference_model=survey.truth, gcp=survey.root / "gcp_list.txt", jobs=args.jobs,
-                             dense=dense, sfm=SfmOptions(seed=args.seed))
+                             dense=dense, sfm=SfmOptions(seed=args.seed, camera_model=args.camera_model))
     log(f"[2/3] experiment in {root / 'experiment'} (finished stages are kept)")
     Experiment(survey.dark, root / "experiment", opts).run(command=" ".join(["tiepoint"] + sys.argv[1:]))
     from .report.html import build_report
@@ -1003,6 +1003,11 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--k1", type=float, help="radial distortion k1 (COLMAP's RADIAL model)")
     dm.add_argument("--k2", type=float, help="radial distortion k2")
     dm.add_argument("--seed", type=int, default=0, help="seed of the rendering and of COLMAP")
+    from .sfm.reconstruct import CAMERA_MODELS, DEFAULT_CAMERA_MODEL
+
+    dm.add_argument("--camera-model", default=DEFAULT_CAMERA_MODEL, choices=CAMERA_MODELS,
+                    help="COLMAP camera model of the reconstructions (SIMPLE_RADIAL for the figures measured "
+                         "before 17 December 2026)")
     dm.add_argument("--render-only", action="store_true",
                     help="render the survey into WORKSPACE/survey and stop (for tiepoint compare with options "
                     "of your own)")

@@ -12,8 +12,9 @@ then area-averaged).
 
 Two terrains give the same kind of ground.  ``raster`` holds the block as
 one grid at ``ground_resolution`` (DEM stretched over the block): the
-survey of earlier versions, byte for byte, and about 60 bytes a cell, so
-only for small blocks.  ``procedural`` evaluates the ground where each ray
+survey of earlier versions, byte for byte (but for the true camera, written
+as RADIAL since renderer 3), and about 60 bytes a cell, so only for small
+blocks.  ``procedural`` evaluates the ground where each ray
 lands (the DEM at 0.5 m cells, mirrored to cover any block; each field's
 crop, orientation and tint drawn once; the fine detail from two wrapped
 noise tiles of coprime sizes), so memory stays that of one image at any
@@ -66,7 +67,7 @@ from ..degrade import low_light, vignette
 from ..io.images import list_images, write_atomic
 
 #: bump when the same spec would render other files, so a kept survey is rendered again
-RENDERER = 2
+RENDERER = 3  # 3: the true camera is RADIAL (k2 = 0 for a one-term lens); the images are those of 2
 #: the largest raster terrain ``auto`` takes (cells; about 60 bytes each while it is made)
 RASTER_MAX_CELLS = 24_000_000
 #: the frame of a survey without ``crs``: local metres, X east, Y north, Z up

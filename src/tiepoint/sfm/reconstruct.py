@@ -25,9 +25,9 @@ CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV
                  "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE", "FULL_OPENCV")
 #: the camera model of every reconstruction unless ``--camera-model`` says otherwise.  RADIAL (f, cx, cy,
 #: k1, k2) rather than COLMAP's SIMPLE_RADIAL (k1 only): on the rendered survey through a two-term lens
-#: the check points' height error fell from 69 cm to 3-5 cm, on copr the check accuracy was the same
-#: with a lower reprojection error, and on the five lom scenes it registered as many images with as many
-#: points (docs/georeferencing.md#choosing-the-camera-model).  Survey software models k2 too: OpenSfM's
+#: the check points' height error fell from 69 cm to 3-5 cm, on copr the check accuracy was the same,
+#: and on the five lom scenes it registered as many images with as many points (within 0.9 %)
+#: (docs/georeferencing.md#choosing-the-camera-model).  Survey software models k2 too: OpenSfM's
 #: perspective camera has k1 and k2, and OpenDroneMap's automatic lens prefers Brown's model.
 DEFAULT_CAMERA_MODEL = "RADIAL"
 MATCHERS = ("auto", "exhaustive", "sequential", "spatial", "retrieval")
