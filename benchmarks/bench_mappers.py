@@ -20,6 +20,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from tiepoint.io.images import list_images  # tiepoint first: it loads zlib before pycolmap
+from tiepoint.cli import add_camera_model
 from tiepoint.sfm import reconstruct as R
 
 import pycolmap  # noqa: E402
@@ -35,9 +36,7 @@ def main(argv: list[str]) -> None:
     ap.add_argument("--threads", default="1,2")
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--label", default="")
-    ap.add_argument("--camera-model", default=R.DEFAULT_CAMERA_MODEL, choices=R.CAMERA_MODELS,
-                    help="COLMAP camera model (default: Tiepoint's, RADIAL; the figures before 17 December 2026 "
-                         "used SIMPLE_RADIAL)")
+    add_camera_model(ap)
     a = ap.parse_args(argv)
     pycolmap.logging.minloglevel = 2
     images, work = Path(a.images), Path(a.workdir)

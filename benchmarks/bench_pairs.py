@@ -21,6 +21,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from tiepoint.experiment import stages as S  # tiepoint first: it loads zlib before pycolmap
+from tiepoint.cli import add_camera_model
 from tiepoint.geo.gps import image_fixes, projected
 from tiepoint.io.images import list_images
 from tiepoint.sfm import pairs as P
@@ -37,9 +38,7 @@ def main(argv: list[str]) -> None:
     ap.add_argument("--max-image-size", type=int, default=3200)
     ap.add_argument("--neighbours", default="5,10,20")
     ap.add_argument("--label", default="")
-    ap.add_argument("--camera-model", default=R.DEFAULT_CAMERA_MODEL, choices=R.CAMERA_MODELS,
-                    help="COLMAP camera model (default: Tiepoint's, RADIAL; the figures before 17 December 2026 "
-                         "used SIMPLE_RADIAL)")
+    add_camera_model(ap)
     a = ap.parse_args(argv)
     pycolmap.logging.minloglevel = 2
     images, work = Path(a.images), Path(a.workdir)

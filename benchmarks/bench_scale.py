@@ -25,8 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from tiepoint.experiment.compare import Experiment, ExperimentOptions  # tiepoint first: zlib before pycolmap
+from tiepoint.cli import add_camera_model
 from tiepoint.experiment.synthetic import SurveySpec, make_survey, open_survey, survey_problem
-from tiepoint.sfm.reconstruct import CAMERA_MODELS, DEFAULT_CAMERA_MODEL, SfmOptions
+from tiepoint.sfm.reconstruct import SfmOptions
 
 import pycolmap  # noqa: E402
 
@@ -46,9 +47,7 @@ def main(argv: list[str]) -> None:
     ap.add_argument("--images", default="50,100,200,400,800")
     ap.add_argument("--mappers", default="global,incremental")
     ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--camera-model", default=DEFAULT_CAMERA_MODEL, choices=CAMERA_MODELS,
-                    help="COLMAP camera model (default: Tiepoint's, RADIAL; the figures before 17 December 2026 "
-                         "used SIMPLE_RADIAL)")
+    add_camera_model(ap)
     a = ap.parse_args(argv)
     pycolmap.logging.minloglevel = 2
     work = Path(a.workdir)

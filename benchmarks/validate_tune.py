@@ -22,9 +22,10 @@ import time
 from pathlib import Path
 
 from tiepoint.experiment.compare import Experiment, ExperimentOptions  # tiepoint first: it loads zlib before pycolmap
+from tiepoint.cli import add_camera_model
 from tiepoint.experiment.results import rank_key
 from tiepoint.experiment.tune import TuneOptions, spearman, tune
-from tiepoint.sfm.reconstruct import CAMERA_MODELS, DEFAULT_CAMERA_MODEL, SfmOptions
+from tiepoint.sfm.reconstruct import SfmOptions
 from tiepoint.sfm.workspace import write_json
 
 import pycolmap  # noqa: E402
@@ -47,9 +48,7 @@ def main(argv: list[str]) -> None:
     ap.add_argument("--patch", type=int, default=8)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--label", default="")
-    ap.add_argument("--camera-model", default=DEFAULT_CAMERA_MODEL, choices=CAMERA_MODELS,
-                    help="COLMAP camera model (default: Tiepoint's, RADIAL; the figures before 17 December 2026 "
-                         "used SIMPLE_RADIAL)")
+    add_camera_model(ap)
     a = ap.parse_args(argv)
     pycolmap.logging.minloglevel = 2
     work = Path(a.workdir)

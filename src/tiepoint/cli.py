@@ -389,15 +389,21 @@ def _experiment_options(args: argparse.Namespace):
                              jobs=args.jobs, sfm=sfm, scheduler=getattr(args, "scheduler", None))
 
 
+def add_camera_model(p: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    """``--camera-model``, the same for every command and benchmark that reconstructs."""
+    from .sfm.reconstruct import CAMERA_MODELS, DEFAULT_CAMERA_MODEL
+
+    p.add_argument("--camera-model", default=DEFAULT_CAMERA_MODEL, choices=CAMERA_MODELS,
+                   help="COLMAP camera model (RADIAL: focal length, principal point, k1 and k2); SIMPLE_RADIAL "
+                        "(k1 only) was the default before 17 December 2026, and the figures measured before then "
+                        "used it; SIMPLE_RADIAL_FISHEYE for wide action cameras")
+
+
 def _add_sfm_options(p: argparse.ArgumentParser) -> None:
-    from .sfm.reconstruct import (CAMERA_MODELS, COLMAP_PEAK_THRESHOLD, DEFAULT_CAMERA_MODEL, GLOBAL_FROM, MAPPERS,
-                                  MATCHERS)
+    from .sfm.reconstruct import COLMAP_PEAK_THRESHOLD, GLOBAL_FROM, MAPPERS, MATCHERS
 
     g = p.add_argument_group("reconstruction (pycolmap, the same for every variant)")
-    g.add_argument("--camera-model", default=DEFAULT_CAMERA_MODEL, choices=CAMERA_MODELS,
-                   help="COLMAP camera model (RADIAL: focal length, principal point, k1 and k2); SIMPLE_RADIAL "
-                        "(k1 only) was the default before 17 December 2026; SIMPLE_RADIAL_FISHEYE for wide action "
-                        "cameras")
+    add_camera_model(g)
     g.add_argument("--camera-per-image", action="store_true", help="one camera per image instead of one for all")
     g.add_argument("--camera-params",
                    help="known intrinsics as COLMAP's list for the camera model, e.g. 'f,cx,cy,k1,k2' for RADIAL "
@@ -1003,11 +1009,7 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--k1", type=float, help="radial distortion k1 (COLMAP's RADIAL model)")
     dm.add_argument("--k2", type=float, help="radial distortion k2")
     dm.add_argument("--seed", type=int, default=0, help="seed of the rendering and of COLMAP")
-    from .sfm.reconstruct import CAMERA_MODELS, DEFAULT_CAMERA_MODEL
-
-    dm.add_argument("--camera-model", default=DEFAULT_CAMERA_MODEL, choices=CAMERA_MODELS,
-                    help="COLMAP camera model of the reconstructions (SIMPLE_RADIAL for the figures measured "
-                         "before 17 December 2026)")
+    add_camera_model(dm)
     dm.add_argument("--render-only", action="store_true",
                     help="render the survey into WORKSPACE/survey and stop (for tiepoint compare with options "
                     "of your own)")

@@ -22,8 +22,9 @@ block size.  ``auto`` takes the raster while it has at most
 ``RASTER_MAX_CELLS`` cells.
 
 Optional: a real lens (COLMAP's ``RADIAL`` ``k1, k2``; with ``k2 = 0`` it
-is ``SIMPLE_RADIAL``'s one-term lens; each pixel's ray is COLMAP's own undistortion of that pixel, so the
-true camera projects exactly what the image shows), and a real place: with
+is ``SIMPLE_RADIAL``'s one-term lens; each pixel's ray is COLMAP's own
+undistortion of that pixel, so the true camera projects exactly what the
+image shows), and a real place: with
 ``crs`` (a projected CRS in metres, e.g. ``EPSG:32632``) the block's local
 frame sits at ``origin`` in it, every image carries GPS latitude, longitude
 and altitude in its EXIF as a drone writes them (optionally with seeded
