@@ -1,8 +1,8 @@
 """Does ``tiepoint tune`` pick what a full compare of every candidate would?
 
 For one image set: ``tune`` with each seed, then the full experiment of
-every candidate the first seed's tune scored (the same options, one
-mapping seed), and the comparison: Spearman's rank correlation of the two
+every candidate any seed's tune scored (the same options, one mapping
+seed), and the comparison: Spearman's rank correlation of the two
 rankings, the pick's registered images and 3D points against the best full
 variant's (the regret), whether the seeds agree on the pick, and the
 tune's time against the full run's: wall time, and CPU time (this process
@@ -46,6 +46,7 @@ def main(argv: list[str]) -> None:
     ap.add_argument("--candidates", default="default")
     ap.add_argument("--sample", type=int, default=0)
     ap.add_argument("--patch", type=int, default=8)
+    ap.add_argument("--sample-image-size", type=int, default=0)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--label", default="")
     add_camera_model(ap)
@@ -55,14 +56,16 @@ def main(argv: list[str]) -> None:
     seeds = [int(s) for s in a.seeds.split(",")]
     tunes, tune_cpu = {}, {}
     for s in seeds:
-        opts = TuneOptions(candidates=a.candidates, sample=a.sample, patch=a.patch, jobs=a.jobs,
+        opts = TuneOptions(candidates=a.candidates, sample=a.sample, patch=a.patch, image_size=a.sample_image_size, jobs=a.jobs,
                            sfm=SfmOptions(max_image_size=a.max_image_size, seed=s, camera_model=a.camera_model))
         c = cpu()
         tunes[s] = tune(a.images, work / f"tune-seed{s}", opts, log=lambda m: None)
         tune_cpu[s] = cpu() - c
-    first = tunes[seeds[0]]
-    cands = [{k: r[k] for k in ("name", "pipeline", "peak_threshold")} for r in first["ranking"]]
-    cands.sort(key=lambda c: c["name"] != "original")
+    cands: dict[str, dict] = {}
+    for doc in tunes.values():  # every candidate any seed scored, the original first
+        for r in doc["ranking"]:
+            cands.setdefault(r["name"], {k: r[k] for k in ("name", "pipeline", "peak_threshold")})
+    cands = sorted(cands.values(), key=lambda c: c["name"] != "original")
     t, c = time.perf_counter(), cpu()
     full = Experiment(a.images, work / "full", ExperimentOptions(
         candidates=cands, methods=[], thresholds=[], quality=False, georeference=False, jobs=a.jobs,
@@ -82,7 +85,7 @@ def main(argv: list[str]) -> None:
                    "pick_points": pick["points3D"], "best_points": best["points3D"],
                    "points_ratio": pick["points3D"] / max(best["points3D"], 1),
                    "tune_seconds": doc["seconds"], "tune_cpu_seconds": tune_cpu[s],
-                   "sample": len(doc["sample"]["images"])}
+                   "sample": len(doc["sample"]["images"]), "sample_image_size": doc["sample"].get("image_size")}
     out = {"images": a.images, "full_order": full_order, "full_seconds": full_seconds, "full_cpu_seconds": full_cpu,
            "seeds": rows,
            "full": {n: {"registered": v["registered"], "points3D": v["points3D"], "models": v["models"]}

@@ -166,3 +166,25 @@ def test_work_that_fails_exits_1_and_bad_input_2(tmp_path, natural, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("tiepoint: ") and "2.jpg" in err[-1] or "2 of the 3 images" in err[-1], err[-1]
     assert main(["compare", str(imgs), str(tmp_path / "ws"), "--methods", "sharpen"]) == 2
+
+
+def test_a_killed_writers_log_is_not_replayed_onto_the_next_database(survey, tmp_path):
+    """A run killed while it matched leaves ``database.db-wal``. SQLite
+    replays such a log onto whatever file is called ``database.db`` next,
+    and so onto the database a new extraction renames into place: a copr
+    variant's database lost all 41 images that way. The extraction removes
+    the old database's log."""
+    from tiepoint.sfm import reconstruct as R
+
+    names = sorted(p.name for p in survey.dark.iterdir() if p.suffix == ".jpg")[:3]
+    db = tmp_path / "database.db"
+    opts = R.SfmOptions(max_image_size=320)
+    R.extract(db, survey.dark, names, opts)
+    # a writer that committed, then was killed before SQLite folded its log back into the file
+    code = ("import os, signal, sqlite3, sys\n"
+            "c = sqlite3.connect(sys.argv[1]); c.execute('PRAGMA journal_mode=WAL')\n"
+            "c.execute('DELETE FROM images'); c.commit(); os.kill(os.getpid(), signal.SIGKILL)")
+    subprocess.run([sys.executable, "-c", code, str(db)], timeout=60)
+    assert db.with_name("database.db-wal").stat().st_size > 0
+    R.extract(db, survey.dark, names, opts)
+    assert R.database_images(db) == names

@@ -11,8 +11,8 @@ import numpy as np
 import pycolmap
 import pytest
 
-from tiepoint.experiment.tune import (Candidate, choose_sample, first_round, full_candidates, rank, second_round,
-                                      spearman)
+from tiepoint.experiment.tune import (Candidate, NoAnswer, Sample, answered, choose_sample, first_round,
+                                      full_candidates, rank, sample_image_size, second_round, spearman)
 from tiepoint.sfm import pairs as P
 
 pycolmap.logging.minloglevel = 2
@@ -115,6 +115,21 @@ def test_full_candidates_are_the_original_the_top_and_the_control():
     assert [c["name"] for c in full_candidates(doc, 3)] == ["original", "amce+sift-0.001", "amce", "sift-0.001"]
 
 
+def test_sample_image_size_is_half_the_full_runs_within_bounds():
+    assert sample_image_size(3200) == 1600  # the default run: 1600 px
+    assert sample_image_size(800) == 400  # copr's validation
+    assert sample_image_size(1000) == 500
+    assert sample_image_size(600) == 400  # not below the floor
+    assert sample_image_size(300) == 300  # nor above the full run's own size
+
+
+def test_a_ranking_where_nothing_reconstructed_is_no_answer():
+    sample = Sample("all", [list("abcd")], [])
+    answered([{"registered": 0}, {"registered": 3}], sample)  # one model of three images: an answer
+    with pytest.raises(NoAnswer, match="at best 2 of its 4 images"):
+        answered([{"registered": 2}, {"registered": 0}], sample)
+
+
 def test_spearman_by_hand():
     assert spearman(list("abcd"), list("abcd")) == 1.0
     assert spearman(list("abcd"), list("dcba")) == -1.0
@@ -144,6 +159,39 @@ def test_tune_ranks_a_survey_where_the_answer_is_known(survey, tmp_path):
     assert doc["ranking"][-1]["registered"] < 3
     assert len(doc["sample"]["images"]) == 8 and doc["sample"]["of"] == 12 and doc["seconds"] > 0
     assert "choice: clahe" in r.stderr and "SIFT peak threshold" in r.stderr
+
+
+@pytest.mark.slow
+def test_sample_features_are_taken_at_the_sample_image_size(survey, tmp_path):
+    """The survey's 640 x 480 images: at the default (half of 3200 px) the
+    sample is used at its own size; --sample-image-size 320 halves it, so
+    every candidate finds fewer features (COLMAP keeps the cameras and
+    keypoints in the images' own pixels)."""
+    cmd = [sys.executable, "-m", "tiepoint", "tune", str(survey.dark), str(tmp_path / "ws"), "--methods", "clahe",
+           "--sample", "4", "--patch", "4", "--no-refine", "--jobs", "2", "--json"]
+    small = subprocess.run(cmd + ["--sample-image-size", "320"], capture_output=True, text=True, timeout=900)
+    assert small.returncode == 0, small.stderr
+    doc = json.loads(small.stdout)
+    assert doc["sample"]["image_size"] == 320 and "features at up to 320 px" in small.stderr
+    assert doc["options"]["sfm"]["max_image_size"] == 3200  # what the full run would use is kept
+    assert len(doc["ranking"]) == 5
+    whole = subprocess.run(cmd[:5] + [str(tmp_path / "whole")] + cmd[6:], capture_output=True, text=True,
+                           timeout=900)
+    assert whole.returncode == 0, whole.stderr
+    full = json.loads(whole.stdout)
+    assert full["sample"]["image_size"] == 1600
+    kp = lambda d: {r["name"]: r["keypoints"] for r in d["ranking"]}
+    assert all(kp(doc)[n] < kp(full)[n] for n in kp(doc))  # a quarter of the pixels, fewer features
+    bad = subprocess.run(cmd + ["--sample-image-size", "-5"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "sample-image-size" in bad.stderr
+    tiny = subprocess.run(cmd + ["--sample-image-size", "63"], capture_output=True, text=True, timeout=60)
+    assert tiny.returncode == 2 and "at least 64 px, not 63" in tiny.stderr
+    # 64 px: SIFT finds too little for any candidate to reconstruct; a clear failure, not an arbitrary choice
+    ws = tmp_path / "nothing"
+    none = subprocess.run(cmd[:5] + [str(ws)] + cmd[6:] + ["--sample-image-size", "64"], capture_output=True,
+                          text=True, timeout=900)
+    assert none.returncode == 1 and "no candidate reconstructed the sample" in none.stderr
+    assert none.stdout == "" and not (ws / "tune.json").exists()
 
 
 @pytest.mark.slow

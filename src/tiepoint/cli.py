@@ -577,6 +577,9 @@ def _add_tune_options(g) -> None:
     g.add_argument("--sample", type=JOBS, default=0,
                    help="images in the sample, 0: a quarter of the set, 12 to 24")
     g.add_argument("--patch", type=COUNT, default=8, help="images per patch of overlapping images in the sample")
+    g.add_argument("--sample-image-size", type=JOBS, default=0, metavar="PX",
+                   help="longest side of the sample's features, 0: half of --max-image-size, at least 400 "
+                        "(images already smaller are used as they are)")
     g.add_argument("--no-refine", action="store_true",
                    help="skip the second round (the best enhancements with a lowered threshold and their "
                         "parameter neighbours)")
@@ -587,7 +590,7 @@ def _tune_options(args: argparse.Namespace, sfm):
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else None
     return TuneOptions(candidates=args.candidates, methods=methods, pipelines=_pipelines(args), sample=args.sample,
-                       patch=args.patch, refine=not args.no_refine, jobs=args.jobs, jpeg_quality=args.quality,
+                       patch=args.patch, image_size=args.sample_image_size, refine=not args.no_refine, jobs=args.jobs, jpeg_quality=args.quality,
                        sfm=sfm)
 
 

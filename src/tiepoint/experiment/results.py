@@ -352,7 +352,8 @@ def tune_sample(tuned: dict[str, Any]) -> str:
     n = len(s["patches"])
     how = ("the whole set" if s["how"] == "all" else
            f"{s['how']}: {n} {'patch' if n == 1 else 'patches'} of overlapping images")
-    return (f"Sample: {len(s['images'])} of {s['of']} images ({how}, {s['pairs']} pairs), {tuned['seconds']:.0f} s. "
+    px = f", features at up to {s['image_size']} px" if s.get("image_size") else ""
+    return (f"Sample: {len(s['images'])} of {s['of']} images ({how}, {s['pairs']} pairs{px}), {tuned['seconds']:.0f} s. "
             f"Ranked: {TUNE_RANKED_BY}.")
 
 

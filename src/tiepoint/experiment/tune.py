@@ -13,7 +13,9 @@ sample, instead of reconstructing every candidate in full.
    The pairs to match are the pairs inside each patch.
 3. **Score.** Every candidate is reconstructed on the sample with the full
    run's own options (extraction, matching of the sample pairs, mapping),
-   through the experiment's stages, in parallel, resumable.  A candidate
+   except that its features are taken at half the full run's size where
+   the images are larger than that (:func:`sample_image_size`), through
+   the experiment's stages, in parallel, resumable.  A candidate
    that registers less than 80 % of the images the best one registers in
    the sample loses (:func:`rank`); the rest are ranked by the features
    they detect in the sample times the tie points those give (keypoints x
@@ -48,11 +50,15 @@ from ..sfm import pairs as P
 from ..sfm import reconstruct as R
 from ..sfm.workspace import Workspace, fingerprint, write_json
 from . import stages as S
-from .compare import Experiment, ExperimentError, ExperimentOptions, _log
+from .compare import Experiment, ExperimentError, ExperimentOptions, WorkFailed, _log
 from .results import TUNE_GATE
 
 SWEEP = (0.004, 0.002, 0.001)
-TUNE_VERSION = 2  # bump when the sample or the score would change
+TUNE_VERSION = 3  # bump when the sample or the score would change
+#: the smallest size (longest side, px) the sample's features are taken at by default
+SAMPLE_IMAGE_FLOOR = 400
+#: the smallest --sample-image-size accepted: below it SIFT finds next to nothing
+SAMPLE_IMAGE_MIN = 64
 
 #: parameter neighbours of each registry method, tried in the refine round
 NEIGHBOURS: dict[str, list[tuple[str, str]]] = {
@@ -76,6 +82,10 @@ WIDE: list[tuple[str, str]] = [
 
 class TuneError(ExperimentError):
     pass
+
+
+class NoAnswer(TuneError, WorkFailed):
+    """The sample runs finished, and none of them reconstructed anything."""
 
 
 @dataclass(frozen=True)
@@ -161,6 +171,17 @@ class Sample:
 def sample_size(n: int) -> int:
     """Images in the default sample: a quarter of the set, 12 to 24."""
     return min(n, max(12, min(24, round(n / 4))))
+
+
+def sample_image_size(max_image_size: int) -> int:
+    """The longest side (px) the sample's features are taken at by default:
+    half the full run's ``max_image_size``, but not below
+    :data:`SAMPLE_IMAGE_FLOOR` nor above the full run's.  COLMAP only ever
+    shrinks, so images already smaller are used as they are: on lom (500 px
+    images, 3200 px runs) nothing changes.  On copr (4272 px images, 800 px
+    runs) the sample at 400 px cost 0.06 of the full compare instead of 0.16,
+    with the same rank correlation (docs/tune.md)."""
+    return min(max_image_size, max(SAMPLE_IMAGE_FLOOR, max_image_size // 2))
 
 
 def _patch_pairs(patches: list[list[str]]) -> list[tuple[str, str]]:
@@ -250,6 +271,17 @@ def rank(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return [rows[i] for i in order]
 
 
+def answered(ranked: list[dict[str, Any]], sample: Sample) -> None:
+    """Refuse a ranking that says nothing: where no candidate reconstructed
+    even three images of the sample, every score is zero and the order is
+    only the candidates' order, so there is no choice to report."""
+    best = max((r["registered"] for r in ranked), default=0)
+    if best < 3:
+        raise NoAnswer(f"no candidate reconstructed the sample (at best {best} of its {len(sample.images)} images "
+                        f"registered), so the ranking would mean nothing; check that the images overlap, or try "
+                        f"a larger --sample or --sample-image-size (the sample runs are kept and resume)")
+
+
 # -------------------------------------------------------------------- tune
 
 
@@ -260,6 +292,7 @@ class TuneOptions:
     pipelines: dict[str, str] = field(default_factory=dict)
     sample: int = 0  # images in the sample (0: a quarter of the set, 12 to 24)
     patch: int = 8  # images per patch
+    image_size: int = 0  # longest side (px) of the sample's features; 0: sample_image_size(sfm.max_image_size)
     refine: bool = True  # the second round
     jobs: int = 0
     jpeg_quality: int = 95
@@ -288,6 +321,10 @@ def tune(images: str | Path, workspace: str | Path, opts: TuneOptions | None = N
         size = opts.sample or sample_size(len(names))
         if size < 3 or opts.patch < 3:
             raise TuneError("the sample needs at least 3 images and patches of at least 3")
+        if opts.image_size and not opts.image_size >= SAMPLE_IMAGE_MIN:
+            raise TuneError(f"the sample image size must be 0 (automatic) or at least {SAMPLE_IMAGE_MIN} px, "
+                            f"not {opts.image_size}")
+        px = opts.image_size or sample_image_size(opts.sfm.max_image_size)
         positions: dict[str, np.ndarray] = {}
         neighbours = None
         frames = R.choose_matcher(names, False, opts.sfm.matcher) == "sequential"
@@ -302,22 +339,24 @@ def tune(images: str | Path, workspace: str | Path, opts: TuneOptions | None = N
         if not pairs_file.exists():
             P.write_pairs(pairs_file, sample.pairs)
         log(f"tune: sample of {len(sample.images)} of {len(names)} images ({sample.how}, {len(sample.patches)} "
-            f"patches, {len(sample.pairs)} pairs)")
+            f"patches, {len(sample.pairs)} pairs), features at up to {px} px")
+        scoring = replace(opts, sfm=replace(opts.sfm, max_image_size=px))
         cands = first_round(opts.candidates, opts.methods, opts.pipelines, base)
         rounds = [[c.name for c in cands]]
-        ranked = _score(images, ws, opts, sample, pairs_file, cands, log)
+        ranked = _score(images, ws, scoring, sample, pairs_file, cands, log)
         if opts.refine:
             extra = second_round(ranked, cands, base)
             if extra:
                 cands = cands + extra
                 rounds.append([c.name for c in extra])
-                ranked = _score(images, ws, opts, sample, pairs_file, cands, log)
+                ranked = _score(images, ws, scoring, sample, pairs_file, cands, log)
+        answered(ranked, sample)
         best = ranked[0]
         doc = {
             "tiepoint": __version__, "images": str(images), "version": TUNE_VERSION,
             "choice": {k: best[k] for k in ("name", "pipeline", "peak_threshold")},
             "ranking": ranked,
-            "sample": {**sample.todict(), "of": len(names)},
+            "sample": {**sample.todict(), "of": len(names), "image_size": px},
             "rounds": rounds, "seed": opts.sfm.seed, "options": opts.todict(),
             "predicts": "registered images and sparse 3D points of a full run with the same options; "
                         "not dense points or georeferencing accuracy",

@@ -94,7 +94,8 @@ class SfmOptions:
 
 def extract(database: Path, image_dir: Path, names: list[str], opts: SfmOptions) -> None:
     """SIFT features of ``names`` (relative to ``image_dir``) into a new
-    database, written under a temporary name and renamed when complete."""
+    database, written under a temporary name and renamed when complete,
+    with any journal of the database it replaces removed."""
     database = Path(database)
     database.parent.mkdir(parents=True, exist_ok=True)
     part = database.with_name(database.stem + ".part" + database.suffix)
@@ -113,6 +114,10 @@ def extract(database: Path, image_dir: Path, names: list[str], opts: SfmOptions)
     mode = pycolmap.CameraMode.SINGLE if opts.single_camera else pycolmap.CameraMode.PER_IMAGE
     pycolmap.extract_features(part, image_dir, image_names=names, camera_mode=mode, reader_options=ro,
                               extraction_options=eo, device=pycolmap.Device.cpu)
+    # the old database's write-ahead log (left by a run killed while it matched) would be replayed onto the
+    # new file by SQLite, which cannot tell they belong to different databases: it goes first
+    for stale in (database.with_name(database.name + s) for s in ("-wal", "-shm", "-journal")):
+        stale.unlink(missing_ok=True)
     part.replace(database)
 
 
