@@ -5,8 +5,10 @@ every candidate any seed's tune scored (the same options, one mapping
 seed), and the comparison: Spearman's rank correlation of the two
 rankings, the pick's registered images and 3D points against the best full
 variant's (the regret), whether the seeds agree on the pick, and the
-tune's time against the full run's: wall time, and CPU time (this process
-and its workers), which the other work on a shared machine disturbs less.
+tune's cost against the full run's: the summed stage seconds of the
+candidates that seed scored (what each stage recorded, so it holds when a
+work folder is reused), and, where this call computed the full run whole,
+its wall time and CPU time (this process and its workers).
 
     python benchmarks/validate_tune.py IMAGES WORKDIR [--seeds 0,1,2] [--max-image-size 1600] [--jobs 2]
 
@@ -16,6 +18,7 @@ Writes WORKDIR/validation.json and prints one Markdown row.
 from __future__ import annotations
 
 import argparse
+import json
 import resource
 import sys
 import time
@@ -37,6 +40,14 @@ def cpu() -> float:
     return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
 
 
+def tune_work(root: Path) -> float:
+    """Summed stage seconds of a tune: the look, the neighbours, and every
+    candidate's stages on the sample."""
+    shared = json.loads((root / "stages.json").read_text()) if (root / "stages.json").exists() else {}
+    variants = json.loads((root / "tune" / "results.json").read_text())["variants"]
+    return sum(r.get("seconds", 0.0) for r in shared.values()) + sum(v["seconds"] for v in variants)
+
+
 def main(argv: list[str]) -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("images")
@@ -56,7 +67,8 @@ def main(argv: list[str]) -> None:
     seeds = [int(s) for s in a.seeds.split(",")]
     tunes, tune_cpu = {}, {}
     for s in seeds:
-        opts = TuneOptions(candidates=a.candidates, sample=a.sample, patch=a.patch, image_size=a.sample_image_size, jobs=a.jobs,
+        opts = TuneOptions(candidates=a.candidates, sample=a.sample, patch=a.patch, image_size=a.sample_image_size,
+                           jobs=a.jobs,
                            sfm=SfmOptions(max_image_size=a.max_image_size, seed=s, camera_model=a.camera_model))
         c = cpu()
         tunes[s] = tune(a.images, work / f"tune-seed{s}", opts, log=lambda m: None)
@@ -72,21 +84,27 @@ def main(argv: list[str]) -> None:
         sfm=SfmOptions(max_image_size=a.max_image_size, seed=seeds[0], camera_model=a.camera_model))
     ).run(command="validate_tune")
     full_seconds, full_cpu = time.perf_counter() - t, cpu() - c
-    if full.get("timing", {}).get("resumed"):
-        full_seconds = full["timing"]["wall_seconds"]
+    whole = sum(v["run_seconds"] for v in full["variants"]) >= 0.9 * sum(v["seconds"] for v in full["variants"])
+    if not whole:  # some variants were computed by an earlier call: this call's times say nothing
+        full_seconds = full_cpu = None
     fv = {v["name"]: v for v in full["variants"]}
     full_order = [v["name"] for v in sorted(full["variants"], key=rank_key, reverse=True)]
     best = fv[full_order[0]]
     rows = {}
     for s, doc in tunes.items():
         pick = fv[doc["choice"]["name"]]
-        rows[s] = {"pick": pick["name"], "spearman": spearman([r["name"] for r in doc["ranking"]], full_order),
+        scored = [r["name"] for r in doc["ranking"]]
+        rows[s] = {"pick": pick["name"], "spearman": spearman(scored, full_order),
+                   "tune_work_seconds": tune_work(work / f"tune-seed{s}"),
+                   "full_work_seconds": sum(fv[n]["seconds"] for n in scored),
                    "pick_registered": pick["registered"], "best_registered": best["registered"],
                    "pick_points": pick["points3D"], "best_points": best["points3D"],
                    "points_ratio": pick["points3D"] / max(best["points3D"], 1),
                    "tune_seconds": doc["seconds"], "tune_cpu_seconds": tune_cpu[s],
+                   "full_seconds": full_seconds, "full_cpu_seconds": full_cpu,
                    "sample": len(doc["sample"]["images"]), "sample_image_size": doc["sample"].get("image_size")}
     out = {"images": a.images, "full_order": full_order, "full_seconds": full_seconds, "full_cpu_seconds": full_cpu,
+           "full_whole": whole,
            "seeds": rows,
            "full": {n: {"registered": v["registered"], "points3D": v["points3D"], "models": v["models"]}
                     for n, v in fv.items()},
@@ -95,14 +113,18 @@ def main(argv: list[str]) -> None:
            "same_pick": len({r["pick"] for r in rows.values()}) == 1}
     write_json(work / "validation.json", out)
     r0 = rows[seeds[0]]
-    ratios = [r["tune_seconds"] / full_seconds for r in rows.values()]
-    cpu_ratios = [r["tune_cpu_seconds"] / max(full_cpu, 1e-9) for r in rows.values()]
+    span = lambda xs: f"{min(xs):.2f}-{max(xs):.2f}"
+    work_ratios = [r["tune_work_seconds"] / max(r["full_work_seconds"], 1e-9) for r in rows.values()]
+    wall = cpu_cell = "n/a (the full run was partly computed before)"
+    if full_seconds is not None:
+        wall = f"{span([r['tune_seconds'] / full_seconds for r in rows.values()])} ({full_seconds:.0f} s)"
+        cpu_cell = f"{span([r['tune_cpu_seconds'] / max(full_cpu, 1e-9) for r in rows.values()])} ({full_cpu:.0f} s)"
     print(f"| {a.label or Path(a.images).name} | {fv['original']['images']} | {r0['sample']} | "
           f"{', '.join(sorted({r['pick'] for r in rows.values()}))} | {best['name']} | "
-          f"{min(r['spearman'] for r in rows.values()):.2f}-{max(r['spearman'] for r in rows.values()):.2f} | "
-          f"{r0['pick_registered']}/{r0['best_registered']} | {100 * min(r['points_ratio'] for r in rows.values()):.0f} % | "
-          f"{'yes' if out['same_pick'] else 'no'} | {min(ratios):.2f}-{max(ratios):.2f} ({full_seconds:.0f} s) | "
-          f"{min(cpu_ratios):.2f}-{max(cpu_ratios):.2f} ({full_cpu:.0f} s) |")
+          f"{span([r['spearman'] for r in rows.values()])} | "
+          f"{r0['pick_registered']}/{r0['best_registered']} | "
+          f"{100 * min(r['points_ratio'] for r in rows.values()):.0f} % | "
+          f"{'yes' if out['same_pick'] else 'no'} | {span(work_ratios)} | {wall} | {cpu_cell} |")
 
 
 if __name__ == "__main__":

@@ -416,6 +416,11 @@ def test_the_tune_ranking_is_one_table_in_the_report_tables_md_and_the_command_l
     assert verdict in md and html.escape(verdict) in text
     cli = results.tune_table(tuned)  # tiepoint tune prints this, without the full runs' column
     assert cli[0] == "| " + " | ".join(heads[:-1]) + " |" and cli[3].startswith("| 2 | original | 0.0066667 | 9 |")
+    tuned["sample"]["image_size"] = 400  # a tune from 17 December on: the size of the sample's features
+    assert "34 pairs, features at up to 400 px), 119 s." in results.tune_sample(tuned)
+    tuned["sample"]["image_size"] = "400"
+    with pytest.raises(ReportError, match=r"tune\.sample\.image_size: "):
+        build_report(_write(tmp_path, _doc(tmp_path, tune=tuned, tune_check=check)))
 
 
 def test_every_measure_row_has_its_unit_in_both_outputs(tmp_path):

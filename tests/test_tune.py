@@ -184,14 +184,15 @@ def test_sample_features_are_taken_at_the_sample_image_size(survey, tmp_path):
     assert all(kp(doc)[n] < kp(full)[n] for n in kp(doc))  # a quarter of the pixels, fewer features
     bad = subprocess.run(cmd + ["--sample-image-size", "-5"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "sample-image-size" in bad.stderr
-    tiny = subprocess.run(cmd + ["--sample-image-size", "63"], capture_output=True, text=True, timeout=60)
-    assert tiny.returncode == 2 and "at least 64 px, not 63" in tiny.stderr
-    # 64 px: SIFT finds too little for any candidate to reconstruct; a clear failure, not an arbitrary choice
-    ws = tmp_path / "nothing"
-    none = subprocess.run(cmd[:5] + [str(ws)] + cmd[6:] + ["--sample-image-size", "64"], capture_output=True,
-                          text=True, timeout=900)
+    for px in ("63", "3201"):  # below SIFT's use, or above the full run's own size
+        out = subprocess.run(cmd + ["--sample-image-size", px], capture_output=True, text=True, timeout=60)
+        assert out.returncode == 2 and f"from 64 px to the full run's --max-image-size (3200), not {px}" in out.stderr
+    # 64 px: SIFT finds too little for any candidate to reconstruct; a clear failure, not an arbitrary choice,
+    # and the 320 px run's tune.json in the same workspace goes, since it answers for other options
+    assert (tmp_path / "ws" / "tune.json").exists()
+    none = subprocess.run(cmd + ["--sample-image-size", "64"], capture_output=True, text=True, timeout=900)
     assert none.returncode == 1 and "no candidate reconstructed the sample" in none.stderr
-    assert none.stdout == "" and not (ws / "tune.json").exists()
+    assert none.stdout == "" and not (tmp_path / "ws" / "tune.json").exists()
 
 
 @pytest.mark.slow

@@ -579,7 +579,8 @@ def _add_tune_options(g) -> None:
     g.add_argument("--patch", type=COUNT, default=8, help="images per patch of overlapping images in the sample")
     g.add_argument("--sample-image-size", type=JOBS, default=0, metavar="PX",
                    help="longest side of the sample's features, 0: half of --max-image-size, at least 400 "
-                        "(images already smaller are used as they are)")
+                        "(or --max-image-size where that is smaller); images already smaller are used as "
+                        "they are")
     g.add_argument("--no-refine", action="store_true",
                    help="skip the second round (the best enhancements with a lowered threshold and their "
                         "parameter neighbours)")
@@ -590,8 +591,8 @@ def _tune_options(args: argparse.Namespace, sfm):
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else None
     return TuneOptions(candidates=args.candidates, methods=methods, pipelines=_pipelines(args), sample=args.sample,
-                       patch=args.patch, image_size=args.sample_image_size, refine=not args.no_refine, jobs=args.jobs, jpeg_quality=args.quality,
-                       sfm=sfm)
+                       patch=args.patch, image_size=args.sample_image_size, refine=not args.no_refine, jobs=args.jobs,
+                       jpeg_quality=args.quality, sfm=sfm)
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
@@ -931,7 +932,8 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Rank candidate preparations of the images (the original, a SIFT threshold "
                         "sweep, every registry method, their parameter neighbours and enhancement with a lowered "
                         f"threshold) by how well a sample of them reconstructs with COLMAP ({TUNE_RANKED_BY}), with "
-                        "the options a full run would use; write WORKSPACE/tune.json. A second "
+                        "the options a full run would use, but features at --sample-image-size; write WORKSPACE/tune.json. "
+                        "A second "
                         "run resumes. The score predicts the sparse reconstruction, not dense points.")
     tn.add_argument("images", help="folder of original images")
     tn.add_argument("workspace", help="output folder (tune.json, and the sample's reconstructions in tune/)")

@@ -179,8 +179,9 @@ def sample_image_size(max_image_size: int) -> int:
     :data:`SAMPLE_IMAGE_FLOOR` nor above the full run's.  COLMAP only ever
     shrinks, so images already smaller are used as they are: on lom (500 px
     images, 3200 px runs) nothing changes.  On copr (4272 px images, 800 px
-    runs) the sample at 400 px cost 0.06 of the full compare instead of 0.16,
-    with the same rank correlation (docs/tune.md)."""
+    runs), with the sample at 400 px, tune cost 0.07 to 0.08 of the full
+    compare's wall time instead of 0.16, and its pick was the best full
+    variant for three seeds (docs/tune.md)."""
     return min(max_image_size, max(SAMPLE_IMAGE_FLOOR, max_image_size // 2))
 
 
@@ -321,9 +322,11 @@ def tune(images: str | Path, workspace: str | Path, opts: TuneOptions | None = N
         size = opts.sample or sample_size(len(names))
         if size < 3 or opts.patch < 3:
             raise TuneError("the sample needs at least 3 images and patches of at least 3")
-        if opts.image_size and not opts.image_size >= SAMPLE_IMAGE_MIN:
-            raise TuneError(f"the sample image size must be 0 (automatic) or at least {SAMPLE_IMAGE_MIN} px, "
-                            f"not {opts.image_size}")
+        if opts.image_size and not SAMPLE_IMAGE_MIN <= opts.image_size <= opts.sfm.max_image_size:
+            raise TuneError(f"the sample image size must be 0 (automatic) or from {SAMPLE_IMAGE_MIN} px to the "
+                            f"full run's --max-image-size ({opts.sfm.max_image_size}), not {opts.image_size}")
+        # tune.json is the answer of the last tune that finished: not of this one until it does
+        ws.tune_json.unlink(missing_ok=True)
         px = opts.image_size or sample_image_size(opts.sfm.max_image_size)
         positions: dict[str, np.ndarray] = {}
         neighbours = None
@@ -344,6 +347,7 @@ def tune(images: str | Path, workspace: str | Path, opts: TuneOptions | None = N
         cands = first_round(opts.candidates, opts.methods, opts.pipelines, base)
         rounds = [[c.name for c in cands]]
         ranked = _score(images, ws, scoring, sample, pairs_file, cands, log)
+        answered(ranked, sample)  # before a refine round built on an order that means nothing
         if opts.refine:
             extra = second_round(ranked, cands, base)
             if extra:

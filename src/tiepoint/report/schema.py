@@ -178,7 +178,7 @@ _DOC = _obj(
                                                "registered": _count, "points3D": _count, "score": _num},
                                               {"keypoints": _count, "observations": _count, "passes": _bool})),
                         "sample": _obj({"how": _str, "images": _list(_str), "patches": _list(_list(_str)),
-                                        "pairs": _count, "of": _count}),
+                                        "pairs": _count, "of": _count}, {"image_size": _count}),
                         "seconds": _num})),
      "tune_check": _opt(_obj({"choice": _str, "best": _str, "full_order": _list(_str)},
                              {"spearman": _opt(_num), "choice_full_rank": _count}))})
