@@ -932,9 +932,9 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Rank candidate preparations of the images (the original, a SIFT threshold "
                         "sweep, every registry method, their parameter neighbours and enhancement with a lowered "
                         f"threshold) by how well a sample of them reconstructs with COLMAP ({TUNE_RANKED_BY}), with "
-                        "the options a full run would use, but features at --sample-image-size; write WORKSPACE/tune.json. "
-                        "A second "
-                        "run resumes. The score predicts the sparse reconstruction, not dense points.")
+                        "the options a full run would use, but features at --sample-image-size; write "
+                        "WORKSPACE/tune.json. A second run resumes. The score predicts the sparse reconstruction, "
+                        "not dense points.")
     tn.add_argument("images", help="folder of original images")
     tn.add_argument("workspace", help="output folder (tune.json, and the sample's reconstructions in tune/)")
     tn.add_argument("--methods", help="comma-separated registry methods to try (default: every one)")

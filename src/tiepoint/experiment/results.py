@@ -353,8 +353,8 @@ def tune_sample(tuned: dict[str, Any]) -> str:
     how = ("the whole set" if s["how"] == "all" else
            f"{s['how']}: {n} {'patch' if n == 1 else 'patches'} of overlapping images")
     px = f", features at up to {s['image_size']} px" if s.get("image_size") else ""
-    return (f"Sample: {len(s['images'])} of {s['of']} images ({how}, {s['pairs']} pairs{px}), {tuned['seconds']:.0f} s. "
-            f"Ranked: {TUNE_RANKED_BY}.")
+    return (f"Sample: {len(s['images'])} of {s['of']} images ({how}, {s['pairs']} pairs{px}), "
+            f"{tuned['seconds']:.0f} s. Ranked: {TUNE_RANKED_BY}.")
 
 
 def tune_full_ranks(check: dict[str, Any] | None) -> dict[str, int]:

@@ -99,7 +99,7 @@ def extract(database: Path, image_dir: Path, names: list[str], opts: SfmOptions)
     database = Path(database)
     database.parent.mkdir(parents=True, exist_ok=True)
     part = database.with_name(database.stem + ".part" + database.suffix)
-    for p in (part, part.with_name(part.name + "-journal"), part.with_name(part.name + "-wal")):
+    for p in (part, *(part.with_name(part.name + s) for s in ("-journal", "-wal", "-shm"))):
         p.unlink(missing_ok=True)
     pycolmap.set_random_seed(opts.seed)
     eo = pycolmap.FeatureExtractionOptions()
