@@ -347,14 +347,14 @@ def tune(images: str | Path, workspace: str | Path, opts: TuneOptions | None = N
         cands = first_round(opts.candidates, opts.methods, opts.pipelines, base)
         rounds = [[c.name for c in cands]]
         ranked = _score(images, ws, scoring, sample, pairs_file, cands, log)
-        answered(ranked, sample)  # before a refine round built on an order that means nothing
+        answered(ranked, sample)  # before a refine round built on an order that means nothing (more
+        # candidates can only raise the best registration, so once is enough)
         if opts.refine:
             extra = second_round(ranked, cands, base)
             if extra:
                 cands = cands + extra
                 rounds.append([c.name for c in extra])
                 ranked = _score(images, ws, scoring, sample, pairs_file, cands, log)
-        answered(ranked, sample)
         best = ranked[0]
         doc = {
             "tiepoint": __version__, "images": str(images), "version": TUNE_VERSION,

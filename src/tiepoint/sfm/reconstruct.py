@@ -99,8 +99,8 @@ def extract(database: Path, image_dir: Path, names: list[str], opts: SfmOptions)
     database = Path(database)
     database.parent.mkdir(parents=True, exist_ok=True)
     part = database.with_name(database.stem + ".part" + database.suffix)
-    for p in (part, *(part.with_name(part.name + s) for s in ("-journal", "-wal", "-shm"))):
-        p.unlink(missing_ok=True)
+    part.unlink(missing_ok=True)
+    _remove_journals(part)
     pycolmap.set_random_seed(opts.seed)
     eo = pycolmap.FeatureExtractionOptions()
     eo.num_threads = opts.threads
@@ -116,9 +116,14 @@ def extract(database: Path, image_dir: Path, names: list[str], opts: SfmOptions)
                               extraction_options=eo, device=pycolmap.Device.cpu)
     # the old database's write-ahead log (left by a run killed while it matched) would be replayed onto the
     # new file by SQLite, which cannot tell they belong to different databases: it goes first
-    for stale in (database.with_name(database.name + s) for s in ("-wal", "-shm", "-journal")):
-        stale.unlink(missing_ok=True)
+    _remove_journals(database)
     part.replace(database)
+
+
+def _remove_journals(database: Path) -> None:
+    """SQLite's rollback journal, write-ahead log and its index beside ``database``."""
+    for suffix in ("-journal", "-wal", "-shm"):
+        database.with_name(database.name + suffix).unlink(missing_ok=True)
 
 
 def database_images(database: Path) -> list[str]:
