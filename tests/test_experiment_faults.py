@@ -2,6 +2,7 @@
 one run at a time, stages recorded only when their outputs check out,
 workers that die with the run, and no workspace inside the images."""
 
+import hashlib
 import json
 import os
 import shutil
@@ -188,3 +189,57 @@ def test_a_killed_writers_log_is_not_replayed_onto_the_next_database(survey, tmp
     assert db.with_name("database.db-wal").stat().st_size > 0
     R.extract(db, survey.dark, names, opts)
     assert R.database_images(db) == names
+
+
+def test_listing_is_by_content_not_by_modification_time(tmp_path):
+    """Stage fingerprints read the images by content: the same bytes under
+    a new time are the same input, other bytes under the same size and time
+    are not (the listing used the time before, and so had both wrong)."""
+    from tiepoint.experiment.stages import listing
+
+    a = tmp_path / "a.jpg"
+    a.write_bytes(b"\xff\xd8" + bytes(range(256)) * 40)
+    first = listing(tmp_path, ["a.jpg"])
+    assert first == [("a.jpg", 10242, hashlib.sha256(a.read_bytes()).hexdigest())]
+    os.utime(a, ns=(10**18, 10**18))  # copied again: a new time, the same bytes
+    assert listing(tmp_path, ["a.jpg"]) == first
+    st = a.stat()
+    data = bytearray(a.read_bytes())
+    data[100] ^= 0xFF
+    a.write_bytes(bytes(data))  # replaced by other bytes of the same size, its time set back
+    os.utime(a, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert a.stat().st_size == st.st_size and a.stat().st_mtime_ns == st.st_mtime_ns
+    assert listing(tmp_path, ["a.jpg"]) != first
+
+
+def test_a_survey_copied_again_or_moved_is_up_to_date(survey, tmp_path):
+    """The survey copied in again from the card or the share (new
+    modification times, new inodes, the same bytes), then the photos and
+    the workspace moved: each rerun finds every stage up to date, the
+    enhanced variant's too (colours from the originals, metrics against
+    them), instead of redoing the whole compare."""
+    images = tmp_path / "photos"
+    shutil.copytree(survey.dark, images)
+    opts = ExperimentOptions(methods=["clahe"], thresholds=[], jobs=2)
+    first = Experiment(images, tmp_path / "ws", opts).run()
+    assert all(v["run_colmap_seconds"] > 0 for v in first["variants"])
+    records = _records(tmp_path / "ws")
+    assert set(records["clahe"]) == {"enhance", "quality", "extract", "match", "map-0"}
+    shutil.rmtree(images)
+    time.sleep(0.01)
+    shutil.copytree(survey.dark, images, copy_function=shutil.copyfile)  # times not kept
+    again = Experiment(images, tmp_path / "ws", opts).run()
+    (tmp_path / "ws").rename(tmp_path / "moved-ws")
+    images.rename(tmp_path / "moved-photos")
+    moved = Experiment(tmp_path / "moved-photos", tmp_path / "moved-ws", opts).run()
+    for doc in (again, moved):
+        assert [v["name"] for v in doc["variants"]] == ["original", "clahe"]
+        for v, w in zip(doc["variants"], first["variants"]):
+            assert v["run_colmap_seconds"] == 0.0 and v["points3D"] == w["points3D"], v["name"]
+            assert v["quality"] == w["quality"]
+    # no stage was done again, enhance and quality included: each record is the first run's
+    assert _records(tmp_path / "moved-ws") == records
+
+
+def _records(ws):
+    return {p.parent.name: json.loads(p.read_text()) for p in sorted((ws / "variants").glob("*/stages.json"))}

@@ -27,6 +27,7 @@ cluster.
 
 from __future__ import annotations
 
+import hashlib
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -88,14 +89,28 @@ def run_stage(ledger: Ledger, name: str, key: str, check: Callable[[dict], str |
     return StageRun(name, ledger.record(name, key, **info), dt)
 
 
-def listing(folder: Path, names: list[str]) -> list[tuple[str, int, int]]:
-    """Names, sizes and modification times of the images ``names`` of a
-    folder: what the stages that read them depend on."""
+def listing(folder: Path, names: list[str]) -> list[tuple[str, int, str]]:
+    """Names, sizes and SHA-256 digests of the images ``names`` of a
+    folder: what the stages that read them depend on.  By content, not by
+    modification time: a survey copied again (new times, the same bytes)
+    is still up to date, and a file replaced by another of the same size
+    and time is not.  Each file is read once per process while its inode,
+    size and times stay the same."""
     out = []
     for n in names:
-        st = (folder / n).stat()
-        out.append((n, st.st_size, st.st_mtime_ns))
+        p = folder / n
+        st = p.stat()
+        memo = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+        digest = _DIGESTS.get(memo)
+        if digest is None:
+            with open(p, "rb") as f:
+                digest = hashlib.file_digest(f, "sha256").hexdigest()
+            _DIGESTS[memo] = digest
+        out.append((n, st.st_size, digest))
     return out
+
+
+_DIGESTS: dict[tuple[int, ...], str] = {}
 
 
 # ------------------------------------------------------- workspace stages
@@ -106,7 +121,7 @@ def look(ws: Workspace, images: Path, names: list[str], sfm: R.SfmOptions, log: 
     the GPS pose priors of their EXIF: what choosing pairs and samples
     needs (done once per image set)."""
     db = ws.look
-    key = fingerprint(["look", pycolmap.__version__, str(images), listing(images, names), LOOK_SIZE, LOOK_FEATURES,
+    key = fingerprint(["look", pycolmap.__version__, listing(images, names), LOOK_SIZE, LOOK_FEATURES,
                        LOOK_THRESHOLD, sfm.camera_model, sfm.single_camera])
 
     def check(rec: dict) -> str | None:
@@ -207,7 +222,8 @@ def quality(exp: "Experiment", spec: "VariantSpec") -> StageRun:
     v = exp.ws.variant(spec.name)
     image_dir, names = exp.image_dir(spec), exp.names_of(spec)
     against = exp.images if spec.kind == "enhanced" else None
-    key = fingerprint(["quality", __version__, listing(image_dir, names), str(against)])
+    key = fingerprint(["quality", __version__, listing(image_dir, names),
+                       None if against is None else listing(against, names)])
 
     def check(rec: dict) -> str | None:
         q = rec.get("quality")
@@ -230,9 +246,8 @@ def extract(exp: "Experiment", spec: "VariantSpec") -> StageRun:
     v = exp.ws.variant(spec.name)
     image_dir, names = exp.image_dir(spec), exp.names_of(spec)
     sfm = exp.sfm(spec)
-    # the variant's own images by their place in the workspace, so a moved workspace resumes
-    where = "variant:images" if image_dir == v.images else str(image_dir)
-    key = fingerprint(["extract", pycolmap.__version__, where, listing(image_dir, names), sfm.fields("extract")])
+    # the images by their content only, so a moved workspace or a survey copied again resumes
+    key = fingerprint(["extract", pycolmap.__version__, listing(image_dir, names), sfm.fields("extract")])
 
     def check(rec: dict) -> str | None:
         held = R.database_images(v.database)
@@ -292,7 +307,9 @@ def mapping(exp: "Experiment", spec: "VariantSpec", seed: int, matched: StageRun
     sfm = exp.sfm(spec)
     image_dir, names = exp.image_dir(spec), exp.names_of(spec)
     colour_from = str(exp.images) if spec.kind == "enhanced" and exp.opts.colours == "original" else ""
-    key = fingerprint(["map", matched.record["fingerprint"], seed, sfm.fields("map"), exp.opts.colours, colour_from])
+    # the originals' content is in the fingerprint already, through the enhance stage's: not their path
+    key = fingerprint(["map", matched.record["fingerprint"], seed, sfm.fields("map"), exp.opts.colours,
+                       bool(colour_from)])
     out = v.sparse(seed)
 
     def check(rec: dict) -> str | None:
@@ -340,7 +357,7 @@ def dense(exp: "Experiment", spec: "VariantSpec", seed: int, mapped: StageRun) -
     except DenseError as e:
         return StageRun(f"dense-{seed}", {"fingerprint": "", "result": no_dense(str(e))})
     key = fingerprint(["dense", DENSE_VERSION, pycolmap.__version__, mapped.record["fingerprint"],
-                       {**dopts.todict(), "backend": backend}, str(colours)])
+                       {**dopts.todict(), "backend": backend}, "original" if colours == exp.images else "own"])
     if not mapped.record["models"]:
         return StageRun(f"dense-{seed}", {"fingerprint": key, "result": no_dense("no model to densify")})
 
