@@ -17,7 +17,7 @@ import pytest
 from PIL import Image
 
 from tiepoint.batch import Manifest, colmap_camera, run_batch
-from tiepoint.io.images import read_image
+from tiepoint.io.images import ImageError, read_image
 from tiepoint.io.video import extract_frames
 from tiepoint.methods import resolve
 from tiepoint.text import printable
@@ -507,3 +507,45 @@ def test_video_frames(tmp_path):
     r = extract_frames(video, tmp_path / "h", every=1, drop_blurred=True)
     assert r["dropped_blurred"] == 2
     assert "frame_000010.jpg" not in r["names"] and "frame_000025.jpg" not in r["names"]
+
+
+def test_a_named_pipe_or_a_link_to_a_device_among_the_images_is_never_opened(tmp_path):
+    """A named pipe called ``pipe.jpg`` blocked ``enhance`` and ``compare``
+    for ever (the open waits for a writer), and a link to /dev/zero called
+    ``zero.png`` would be read without end. Both are skipped with one line
+    each, never opened, and the batch goes on."""
+    from tiepoint.io.images import scan_images
+
+    d = tmp_path / "in"
+    d.mkdir()
+    Image.fromarray(_photo()).save(d / "a.jpg")
+    os.mkfifo(d / "pipe.jpg")
+    os.symlink("/dev/zero", d / "zero.png")
+    images, not_read = scan_images(d)
+    assert images == [d / "a.jpg"]
+    assert [(p.name, why.split(" (")[0]) for p, why in not_read] == [("pipe.jpg", "not a regular file"),
+                                                                     ("zero.png", "not a regular file")]
+    r = subprocess.run([sys.executable, "-m", "tiepoint", "enhance", str(d), str(tmp_path / "out"), "--method", "he"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in (tmp_path / "out").iterdir() if not p.name.startswith(".")) == ["a.jpg"]
+    skipped = [line for line in r.stderr.splitlines() if line.startswith("skipped: ")]
+    assert len(skipped) == 2 and all("not a regular file" in line for line in skipped), r.stderr
+    with pytest.raises(ImageError, match="pipe.jpg: not a regular file"):
+        read_image(d / "pipe.jpg")  # named one by one, as on the command line
+    with pytest.raises(ImageError, match="zero.png: not a regular file"):
+        read_image(d / "zero.png")
+
+
+def test_a_file_larger_than_any_image_of_the_pixel_limit_is_refused_unread(tmp_path):
+    """A huge (here sparse) file named like an image was read whole into
+    memory before its size was known; it is refused from its size."""
+    from tiepoint.io.images import max_bytes
+
+    big = tmp_path / "big.jpg"
+    with open(big, "wb") as f:
+        f.truncate(max_bytes(1000) + 1)  # sparse: no disk used
+    assert max_bytes(1000) == 8000 + 64 * 2**20
+    with pytest.raises(ImageError, match=f"big.jpg: {max_bytes(1000) + 1} bytes, more than an image of at most "
+                                         "1000 pixels"):
+        read_image(big, max_pixels=1000)

@@ -24,6 +24,7 @@ from __future__ import annotations
 import io
 import os
 import re
+import stat
 import struct
 import tempfile
 import zlib
@@ -90,6 +91,16 @@ def output_name(path: Path) -> Path:
     return path.with_suffix(".tif") if path.suffix.lower() in RAW_SUFFIXES else path
 
 
+NOT_A_FILE = "not a regular file (a named pipe, a device or a socket): never opened"
+
+
+def max_bytes(max_pixels: int) -> int:
+    """The largest file an image of ``max_pixels`` can be: uncompressed at
+    16 bits in four channels, plus 64 MiB of metadata.  A larger file is
+    refused before it is read, so a huge or sparse file costs no memory."""
+    return max_pixels * 8 + (64 << 20)
+
+
 def _fail(path: Path, why: str) -> ImageError:
     return ImageError(f"{printable(path)}: {why}")
 
@@ -102,6 +113,13 @@ def read_image(path: str | os.PathLike, max_pixels: int = DEFAULT_MAX_PIXELS) ->
     """
     path = Path(path)
     try:
+        st = path.stat()
+        if not stat.S_ISREG(st.st_mode):  # a named pipe would block the open, a device read without end
+            raise _fail(path, NOT_A_FILE)
+        if st.st_size > max_bytes(max_pixels):
+            raise _fail(path, f"{st.st_size} bytes, more than an image of at most {max_pixels} pixels "
+                              f"can take ({max_bytes(max_pixels)} bytes at 16 bits in 4 channels, "
+                              "plus 64 MiB of metadata)")
         raw = path.read_bytes()
     except OSError as e:
         raise _fail(path, e.strerror or str(e)) from None
@@ -602,8 +620,10 @@ def write_like(path: str | os.PathLike, source: SourceImage, pixels: np.ndarray,
 def scan_images(folder: str | os.PathLike) -> tuple[list[Path], list[tuple[Path, str]]]:
     """Image files under ``folder`` (recursively, sorted, hidden names
     skipped), and the things found there that are not read, each with the
-    reason: images of other formats, videos, and symbolic links to folders
-    (never followed, so a link cannot loop or lead out of the tree)."""
+    reason: images of other formats, videos, symbolic links to folders
+    (never followed, so a link cannot loop or lead out of the tree), and
+    names of images that are not regular files (a named pipe or a link to
+    a device: never opened, so they cannot block or fill the memory)."""
     folder = Path(folder)
     images, not_read = [], []
     for root, dirs, files in os.walk(folder, followlinks=False):
@@ -616,7 +636,14 @@ def scan_images(folder: str | os.PathLike) -> tuple[list[Path], list[tuple[Path,
             if name.startswith("."):
                 continue
             if suffix in IMAGE_SUFFIXES:
-                images.append(Path(root) / name)
+                try:
+                    regular = stat.S_ISREG(os.stat(os.path.join(root, name)).st_mode)
+                except OSError:  # a link to nothing: listed, and the reader names it
+                    regular = True
+                if regular:
+                    images.append(Path(root) / name)
+                else:
+                    not_read.append((Path(root) / name, NOT_A_FILE))
             elif suffix in OTHER_IMAGE_SUFFIXES:
                 not_read.append((Path(root) / name, f"{OTHER_IMAGE_SUFFIXES[suffix]} is not a format Tiepoint "
                                                     "reads (JPEG, PNG, TIFF, camera RAW)"))
