@@ -363,6 +363,62 @@ def test_cli_georeference_says_which_targets_images_and_why(tmp_path, model_dir,
                         "IMG_1.jpg)\n") and err.count("\n") == 1
 
 
+def test_cli_georeference_never_writes_over_its_input_model(tmp_path, model_dir, capsys):
+    """``--out`` one level above the model (``sparse/0`` as MODEL, ``sparse`` as
+    ``--out`` of a model folder called ``model``) made ``model/`` the input
+    model itself, and the georeferenced model was written over it."""
+    from tiepoint.cli import main
+
+    gcp = _write(tmp_path, _gcp_lines({n: _ALL_THREE for n in _POINTS}))
+    before = {p.name: p.read_bytes() for p in model_dir.iterdir()}
+    assert main(["georeference", str(model_dir), str(gcp), "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and "its model/ is the input model" in err[0], err
+    assert {p.name: p.read_bytes() for p in model_dir.iterdir()} == before
+
+
+def test_cli_georeference_rerun_leaves_only_its_own_results(tmp_path, model_dir, capsys):
+    """A second run into the same folder replaced the model and the record
+    but kept the first run's DSM, orthophoto and GPS record beside them
+    (another model's), and a run killed while it wrote left a half model.
+    The model is now written aside and put in place whole, what the run does
+    not make again is removed, and a killed run's leftovers go."""
+    import json
+
+    from tiepoint.cli import main
+
+    gcp = _write(tmp_path, _gcp_lines({n: _ALL_THREE for n in _POINTS}))
+    out = tmp_path / "geo"
+    assert main(["georeference", str(model_dir), str(gcp), "--check", "gcp05", "--out", str(out)]) == 0
+    first = json.loads((out / "accuracy.json").read_text())
+    # what an earlier run with --images and GPS left, and a run killed while it wrote its model
+    for name in ("dsm.tif", "orthophoto.tif", "georeference.json"):
+        (out / name).write_text("an earlier run's")
+    (out / ".model-k1ll3d").mkdir()
+    (out / ".model-k1ll3d" / "cameras.bin").write_bytes(b"\x01")
+    assert main(["georeference", str(model_dir), str(gcp), "--check", "gcp05", "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert sorted(p.name for p in out.iterdir() if p.name != ".tiepoint.lock") == ["accuracy.json", "model"]
+    assert json.loads((out / "accuracy.json").read_text()) == first
+    assert pycolmap.Reconstruction(out / "model").num_reg_images() == 3
+
+
+def test_cli_georeference_second_run_into_a_busy_folder_is_refused(tmp_path, model_dir):
+    import subprocess
+    import sys
+
+    from tiepoint.runtime import FolderLock
+
+    gcp = _write(tmp_path, _gcp_lines({n: _ALL_THREE for n in _POINTS}))
+    out = tmp_path / "geo"
+    out.mkdir()
+    with FolderLock(out):  # a run in progress (this process)
+        r = subprocess.run([sys.executable, "-m", "tiepoint", "georeference", str(model_dir), str(gcp),
+                            "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.startswith("tiepoint: ") and "in use by process" in r.stderr, r.stderr
+    assert r.stderr.count("\n") == 1 and not (out / "model").exists()
+
+
 @pytest.mark.parametrize("out", ["/proc/version", "FILE", "FILE/sub", "MISSING_MODEL"])
 def test_cli_georeference_refuses_bad_paths_in_one_line(tmp_path, model_dir, capsys, out):
     from tiepoint.cli import main

@@ -24,7 +24,7 @@ from typing import Any, Callable, NoReturn
 
 from . import __version__
 from .methods.registry import POSITIVE, Range
-from .runtime import FolderInUse
+from .runtime import FolderInUse, FolderLock
 from .sfm.workspace import Workspace, strict_json
 from .text import printable
 
@@ -499,17 +499,15 @@ def _add_geo_options(p: argparse.ArgumentParser, gcp_option: bool = True) -> Non
 
 
 def cmd_georeference(args: argparse.Namespace) -> int:
-    import pycolmap
-
-    from .geo import gps
     from .geo.gcp import GcpError, parse_gcp, split_targets
-    from .geo.georeference import GeoError, georeference
-    from .geo.raster import dsm_and_ortho
     from .sfm.reconstruct import read_model
-    from .sfm.workspace import write_json
 
     out = Path(args.out)
     _output_folder(out, "--out")
+    model_in = Path(args.model).resolve()
+    if model_in == (out / "model").resolve() or (out / "model").resolve() in model_in.parents:
+        raise UsageError(f"--out {out}: its model/ is the input model {args.model}, which would be replaced; "
+                         "choose another output folder")
     if args.images and not Path(args.images).is_dir():
         raise UsageError(f"--images {args.images}: not a folder")
     if args.gcp_list is None and not args.images:
@@ -528,6 +526,32 @@ def cmd_georeference(args: argparse.Namespace) -> int:
         rec = read_model(args.model)
     except ValueError as e:
         raise UsageError(f"{args.model}: not a COLMAP model ({e})") from None
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        lock = FolderLock(out).acquire()  # one run at a time per output folder
+    except FolderInUse as e:
+        raise UsageError(printable(e)) from None
+    try:
+        return _georeference(args, out, rec, gcp, control if gcp is not None else [],
+                             checks if gcp is not None else [])
+    finally:
+        lock.release()
+
+
+#: what ``georeference`` writes into its output folder besides ``model/``: the rasters (with ``--images``) and
+#: the record, written last, so that a folder with a record is complete
+GEO_RASTERS = ("dsm.tif", "orthophoto.tif")
+GEO_RECORDS = ("accuracy.json", "georeference.json")
+
+
+def _georeference(args: argparse.Namespace, out: Path, rec, gcp, control: list[str], checks: list[str]) -> int:
+    import shutil
+
+    from .geo import gps
+    from .geo.georeference import GeoError, georeference
+    from .geo.raster import dsm_and_ortho
+    from .sfm.workspace import write_json
+
     try:
         if gcp is not None:
             acc, geo = georeference(rec, gcp, control, checks, max_error=args.geo_max_error, seed=args.seed,
@@ -544,10 +568,30 @@ def cmd_georeference(args: argparse.Namespace) -> int:
     except GeoError as e:
         print(f"tiepoint: {e}", file=sys.stderr)
         return 1
-    (out / "model").mkdir(parents=True, exist_ok=True)
-    geo.write(out / "model")
+    # the new model is written beside the old one and put in its place whole; the old records go first, and the
+    # new one is written last, so an interrupted run leaves no folder that claims a result it does not hold
+    for left in out.glob(".model-*"):  # a killed run's (this run holds the folder's lock)
+        shutil.rmtree(left, ignore_errors=True)
+    part = Path(tempfile.mkdtemp(prefix=".model-", dir=out))
+    try:
+        geo.write(part)
+        for name in GEO_RECORDS:
+            (out / name).unlink(missing_ok=True)
+        old = out / "model"
+        if old.is_dir() and not old.is_symlink():
+            gone = Path(tempfile.mkdtemp(prefix=".model-old-", dir=out))
+            old.rename(gone / "model")
+            shutil.rmtree(gone)
+        elif old.exists() or old.is_symlink():
+            old.unlink()
+        part.rename(old)
+    finally:
+        shutil.rmtree(part, ignore_errors=True)
     if args.images:
         acc.update(dsm_and_ortho(geo, Path(args.images), out, crs_wkt))
+    else:  # an earlier run's DSM and orthophoto belong to its model, not to this one
+        for name in GEO_RASTERS:
+            (out / name).unlink(missing_ok=True)
     write_json(record, acc)
     if acc.get("warning"):
         print(f"tiepoint: warning: {acc['warning']}", file=sys.stderr)
