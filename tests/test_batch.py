@@ -535,6 +535,10 @@ def test_a_named_pipe_or_a_link_to_a_device_among_the_images_is_never_opened(tmp
         read_image(d / "pipe.jpg")  # named one by one, as on the command line
     with pytest.raises(ImageError, match="zero.png: not a regular file"):
         read_image(d / "zero.png")
+    r = subprocess.run([sys.executable, "-m", "tiepoint", "enhance", str(d / "pipe.jpg"), str(tmp_path / "one")],
+                       capture_output=True, text=True, timeout=120)
+    errors = [line for line in r.stderr.splitlines() if line.startswith("tiepoint: ")]
+    assert r.returncode == 2 and len(errors) == 1 and "pipe.jpg: not a regular file" in errors[0], r.stderr
 
 
 def test_a_file_larger_than_any_image_of_the_pixel_limit_is_refused_unread(tmp_path):
@@ -545,7 +549,7 @@ def test_a_file_larger_than_any_image_of_the_pixel_limit_is_refused_unread(tmp_p
     big = tmp_path / "big.jpg"
     with open(big, "wb") as f:
         f.truncate(max_bytes(1000) + 1)  # sparse: no disk used
-    assert max_bytes(1000) == 8000 + 64 * 2**20
-    with pytest.raises(ImageError, match=f"big.jpg: {max_bytes(1000) + 1} bytes, more than an image of at most "
-                                         "1000 pixels"):
+    assert max_bytes(1000) == 16000 + 64 * 2**20  # 16 bits in 8 channels, and 64 MiB of metadata
+    with pytest.raises(ImageError, match=f"big.jpg: {max_bytes(1000) + 1} bytes or more, more than an image of "
+                                         "at most 1000 pixels"):
         read_image(big, max_pixels=1000)

@@ -212,6 +212,27 @@ def test_listing_is_by_content_not_by_modification_time(tmp_path):
     assert listing(tmp_path, ["a.jpg"]) != first
 
 
+def test_the_digests_are_kept_in_the_workspace_and_a_damaged_cache_costs_only_time(tmp_path):
+    """Each worker process of a resumed run would read every image again to
+    know it unchanged; the workspace keeps the digests by inode and times."""
+    from tiepoint.experiment import stages as S
+
+    (tmp_path / "a.jpg").write_bytes(b"\xff\xd8 first")
+    cache = tmp_path / "ws" / "digests.json"
+    true = S.listing(tmp_path, ["a.jpg"], cache)
+    doc = json.loads(cache.read_text())
+    (entry,) = doc["files"].values()
+    assert entry[-1] == true[0][2] and entry[2] == 8  # dev, inode, size, times, digest
+    S._DIGESTS.clear()  # another process: only the file's record
+    entry[-1] = "0" * 64  # a record that says otherwise is believed while the file is the same
+    cache.write_text(json.dumps(doc))
+    assert S.listing(tmp_path, ["a.jpg"], cache)[0][2] == "0" * 64
+    S._DIGESTS.clear()
+    cache.write_text("{not json")
+    assert S.listing(tmp_path, ["a.jpg"], cache) == true  # damaged: read again
+    assert json.loads(cache.read_text())["files"]
+
+
 def test_a_survey_copied_again_or_moved_is_up_to_date(survey, tmp_path):
     """The survey copied in again from the card or the share (new
     modification times, new inodes, the same bytes), then the photos and

@@ -381,9 +381,11 @@ def test_cli_georeference_rerun_leaves_only_its_own_results(tmp_path, model_dir,
     """A second run into the same folder replaced the model and the record
     but kept the first run's DSM, orthophoto and GPS record beside them
     (another model's), and a run killed while it wrote left a half model.
-    The model is now written aside and put in place whole, what the run does
-    not make again is removed, and a killed run's leftovers go."""
+    The model is now written aside and put in place whole, what an earlier
+    run wrote and this one does not is removed, a killed run's leftovers
+    go, and nothing else in the folder is touched."""
     import json
+    import os
 
     from tiepoint.cli import main
 
@@ -391,16 +393,45 @@ def test_cli_georeference_rerun_leaves_only_its_own_results(tmp_path, model_dir,
     out = tmp_path / "geo"
     assert main(["georeference", str(model_dir), str(gcp), "--check", "gcp05", "--out", str(out)]) == 0
     first = json.loads((out / "accuracy.json").read_text())
-    # what an earlier run with --images and GPS left, and a run killed while it wrote its model
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (out / "model").stat().st_mode & 0o777 == 0o777 & ~mask  # as mkdir makes it, not mkdtemp's 0700
+    # what an earlier run with --images and GPS wrote (and its marker says so), a run killed while it wrote its
+    # model, and a file of the user's
     for name in ("dsm.tif", "orthophoto.tif", "georeference.json"):
         (out / name).write_text("an earlier run's")
-    (out / ".model-k1ll3d").mkdir()
-    (out / ".model-k1ll3d" / "cameras.bin").write_bytes(b"\x01")
+    (out / ".tiepoint-georeference.json").write_text(json.dumps(["dsm.tif", "georeference.json", "model",
+                                                                "orthophoto.tif"]))
+    (out / ".tiepoint-model-k1ll3d").mkdir()
+    (out / ".tiepoint-model-k1ll3d" / "cameras.bin").write_bytes(b"\x01")
+    (out / "notes.txt").write_text("the user's")
     assert main(["georeference", str(model_dir), str(gcp), "--check", "gcp05", "--out", str(out)]) == 0
     capsys.readouterr()
-    assert sorted(p.name for p in out.iterdir() if p.name != ".tiepoint.lock") == ["accuracy.json", "model"]
+    assert sorted(p.name for p in out.iterdir() if p.name != ".tiepoint.lock") == [
+        ".tiepoint-georeference.json", "accuracy.json", "model", "notes.txt"]
     assert json.loads((out / "accuracy.json").read_text()) == first
     assert pycolmap.Reconstruction(out / "model").num_reg_images() == 3
+    assert json.loads((out / ".tiepoint-georeference.json").read_text()) == ["accuracy.json", "model"]
+
+
+def test_cli_georeference_keeps_what_it_did_not_write(tmp_path, model_dir, capsys):
+    """An output folder of someone else's (OpenDroneMap's, say) loses
+    nothing: its rasters stay, and a ``model/`` of its own is refused."""
+    from tiepoint.cli import main
+
+    gcp = _write(tmp_path, _gcp_lines({n: _ALL_THREE for n in _POINTS}))
+    theirs = tmp_path / "odm"
+    (theirs / "model").mkdir(parents=True)
+    (theirs / "model" / "mine.txt").write_text("theirs")
+    (theirs / "dsm.tif").write_text("theirs")
+    assert main(["georeference", str(model_dir), str(gcp), "--out", str(theirs)]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and "its model/ was not written by tiepoint georeference" in err[0], err
+    assert (theirs / "model" / "mine.txt").read_text() == "theirs"
+    (theirs / "model" / "mine.txt").unlink()
+    (theirs / "model").rmdir()
+    assert main(["georeference", str(model_dir), str(gcp), "--out", str(theirs)]) == 0
+    assert (theirs / "dsm.tif").read_text() == "theirs" and (theirs / "accuracy.json").is_file()
 
 
 def test_cli_georeference_second_run_into_a_busy_folder_is_refused(tmp_path, model_dir):

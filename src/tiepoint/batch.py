@@ -38,8 +38,8 @@ from typing import Any, Callable, Iterable
 import numpy as np
 
 from . import __version__
-from .io.images import (DEFAULT_MAX_PIXELS, FORMAT_SUFFIXES, ImageError, encode_like, list_images, metadata_blocks,
-                        output_name, read_image, scan_images, tiff_ifd0, write_atomic)
+from .io.images import (DEFAULT_MAX_PIXELS, FORMAT_SUFFIXES, NOT_A_FILE, ImageError, encode_like, list_images,
+                        metadata_blocks, output_name, read_image, scan_images, tiff_ifd0, write_atomic)
 from .runtime import FolderInUse, FolderLock, die_with_starter
 from .text import printable
 
@@ -72,6 +72,8 @@ def plan(src: Path, dst: Path, not_read: list[str] | None = None,
     src, dst = Path(src), Path(dst)
     if not src.exists():
         raise FileNotFoundError(f"{printable(src)}: no such file or folder")
+    if not src.is_file() and not src.is_dir():  # a named pipe or a device: never opened
+        raise ValueError(f"{printable(src)}: {NOT_A_FILE}")
     if src.is_file():
         out = dst / output_name(Path(src.name)) if dst.is_dir() else dst
         _check_suffix(src, out)
@@ -272,11 +274,14 @@ def _sha256_file(path: Path) -> str:
 
 
 def _stat(path: Path) -> list[int] | None:
+    """What says a file is the one hashed before: its inode and device, size,
+    and both times (the change time cannot be set back, so a file replaced by
+    another of the same size and modification time is hashed again)."""
     try:
         st = path.stat()
     except OSError:
         return None
-    return [st.st_size, st.st_mtime_ns]
+    return [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino, st.st_dev]
 
 
 def _state_text(path: Path) -> str:
@@ -301,6 +306,7 @@ class Manifest:
         self.entries: dict[str, dict[str, str]] = {}
         self.stats: dict[str, list] = {}
         self._changed = False
+        self._stats_changed = False
         self._load()
         self._journal = None
 
@@ -341,7 +347,7 @@ class Manifest:
             return True
         if _sha256_file(src) == entry["input_sha256"] and _sha256_file(dst) == entry["output_sha256"]:
             self.stats[rel] = now
-            self._changed = True
+            self._stats_changed = True  # the same files, touched (copied again, their mode changed)
             return True
         return False
 
@@ -385,12 +391,18 @@ class Manifest:
         changed, and drop the journal.  OSError if they cannot be written."""
         self._close_journal()
         if not self._changed:
+            if self._stats_changed:  # only the cache: where it cannot be written, the next run hashes again
+                try:
+                    write_atomic(self.dir / "stat-cache.json", json.dumps(self.stats, sort_keys=True).encode())
+                except OSError:
+                    pass
+                self._stats_changed = False
             return
         self.dir.mkdir(parents=True, exist_ok=True)
         doc = {"tiepoint": __version__, "files": {k: self.entries[k] for k in sorted(self.entries)}}
         write_atomic(self.path, (json.dumps(doc, indent=1, sort_keys=True) + "\n").encode())
         write_atomic(self.dir / "stat-cache.json", json.dumps(self.stats, sort_keys=True).encode())
-        self._changed = False
+        self._changed = self._stats_changed = False
         try:
             (self.dir / "journal.jsonl").unlink()
         except FileNotFoundError:

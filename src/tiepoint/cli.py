@@ -532,6 +532,9 @@ def cmd_georeference(args: argparse.Namespace) -> int:
     except FolderInUse as e:
         raise UsageError(printable(e)) from None
     try:
+        if (out / "model").exists() and "model" not in _geo_written(out):
+            raise UsageError(f"--out {out}: its model/ was not written by tiepoint georeference; choose another "
+                             "folder, or remove it")
         return _georeference(args, out, rec, gcp, control if gcp is not None else [],
                              checks if gcp is not None else [])
     finally:
@@ -542,6 +545,24 @@ def cmd_georeference(args: argparse.Namespace) -> int:
 #: the record, written last, so that a folder with a record is complete
 GEO_RASTERS = ("dsm.tif", "orthophoto.tif")
 GEO_RECORDS = ("accuracy.json", "georeference.json")
+#: the names of what the last run wrote into its folder, so that a rerun removes only those
+GEO_MARKER = ".tiepoint-georeference.json"
+
+
+def _geo_written(out: Path) -> set[str]:
+    """What an earlier ``georeference`` wrote into ``out``: the names its
+    marker lists; for a folder written before there was a marker, its
+    products where ``model/`` stands beside one of its records."""
+    known = {"model", *GEO_RASTERS, *GEO_RECORDS}
+    try:
+        names = json.loads((out / GEO_MARKER).read_text())
+        return {n for n in names if n in known} if isinstance(names, list) else set()
+    except FileNotFoundError:
+        if (out / "model").is_dir() and any((out / r).is_file() for r in GEO_RECORDS):
+            return {n for n in known if (out / n).exists()}
+        return set()
+    except (OSError, ValueError):
+        return set()
 
 
 def _georeference(args: argparse.Namespace, out: Path, rec, gcp, control: list[str], checks: list[str]) -> int:
@@ -550,6 +571,7 @@ def _georeference(args: argparse.Namespace, out: Path, rec, gcp, control: list[s
     from .geo import gps
     from .geo.georeference import GeoError, georeference
     from .geo.raster import dsm_and_ortho
+    from .io.images import folder_mode, write_atomic
     from .sfm.workspace import write_json
 
     try:
@@ -569,29 +591,40 @@ def _georeference(args: argparse.Namespace, out: Path, rec, gcp, control: list[s
         print(f"tiepoint: {e}", file=sys.stderr)
         return 1
     # the new model is written beside the old one and put in its place whole; the old records go first, and the
-    # new one is written last, so an interrupted run leaves no folder that claims a result it does not hold
-    for left in out.glob(".model-*"):  # a killed run's (this run holds the folder's lock)
+    # new one is written last, so an interrupted run leaves no folder that claims a result it does not hold.
+    # Only what an earlier run of this command wrote (its marker says what) is ever removed.
+    marker, ours = out / GEO_MARKER, _geo_written(out)
+    for left in out.glob(".tiepoint-model-*"):  # a killed run's (this run holds the folder's lock)
         shutil.rmtree(left, ignore_errors=True)
-    part = Path(tempfile.mkdtemp(prefix=".model-", dir=out))
+    part = Path(tempfile.mkdtemp(prefix=".tiepoint-model-", dir=out))
+    os.chmod(part, folder_mode())  # mkdtemp's folder is the owner's alone; the model is as any output
+    written = ["model", record.name] + (list(GEO_RASTERS) if args.images else [])
     try:
         geo.write(part)
         for name in GEO_RECORDS:
-            (out / name).unlink(missing_ok=True)
+            if name in ours:
+                (out / name).unlink(missing_ok=True)
+        write_atomic(marker, json.dumps(sorted(ours | set(written))).encode())
         old = out / "model"
-        if old.is_dir() and not old.is_symlink():
-            gone = Path(tempfile.mkdtemp(prefix=".model-old-", dir=out))
-            old.rename(gone / "model")
-            shutil.rmtree(gone)
-        elif old.exists() or old.is_symlink():
-            old.unlink()
+        aside = None
+        if old.exists() or old.is_symlink():
+            aside = Path(tempfile.mkdtemp(prefix=".tiepoint-model-old-", dir=out))
+            old.rename(aside / "model")
         part.rename(old)
+        if aside is not None:
+            shutil.rmtree(aside, ignore_errors=True)
     finally:
         shutil.rmtree(part, ignore_errors=True)
     if args.images:
         acc.update(dsm_and_ortho(geo, Path(args.images), out, crs_wkt))
     else:  # an earlier run's DSM and orthophoto belong to its model, not to this one
         for name in GEO_RASTERS:
+            if name in ours:
+                (out / name).unlink(missing_ok=True)
+    for name in GEO_RECORDS:
+        if name in ours and name != record.name:
             (out / name).unlink(missing_ok=True)
+    write_atomic(marker, json.dumps(sorted(written)).encode())
     write_json(record, acc)
     if acc.get("warning"):
         print(f"tiepoint: warning: {acc['warning']}", file=sys.stderr)

@@ -28,6 +28,8 @@ cluster.
 from __future__ import annotations
 
 import hashlib
+import json
+import os
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -38,11 +40,13 @@ import pycolmap
 
 from .. import __version__
 from ..io.colmap_arrays import load_points, ply_counts
-from ..io.images import ImageError, list_images, read_image
+from ..io.images import DEFAULT_MAX_PIXELS, ImageError, list_images, max_bytes, open_regular, read_image
 from ..metrics import metrics
+from ..runtime import FolderLock
 from ..sfm import pairs as P
 from ..sfm import reconstruct as R
-from ..sfm.workspace import Ledger, Variant, Workspace, fingerprint
+from ..sfm.workspace import Ledger, Variant, Workspace, fingerprint, write_json
+from ..text import printable
 
 if TYPE_CHECKING:
     from .compare import Experiment, VariantSpec
@@ -89,28 +93,74 @@ def run_stage(ledger: Ledger, name: str, key: str, check: Callable[[dict], str |
     return StageRun(name, ledger.record(name, key, **info), dt)
 
 
-def listing(folder: Path, names: list[str]) -> list[tuple[str, int, str]]:
+def listing(folder: Path, names: list[str], cache: Path | None = None) -> list[tuple[str, int, str]]:
     """Names, sizes and SHA-256 digests of the images ``names`` of a
     folder: what the stages that read them depend on.  By content, not by
-    modification time: a survey copied again (new times, the same bytes)
+    modification time: a survey copied in again (new times, the same bytes)
     is still up to date, and a file replaced by another of the same size
-    and time is not.  Each file is read once per process while its inode,
-    size and times stay the same."""
-    out = []
+    and time is not.  A file is read again only where its inode, size or
+    times changed since it was read (in this process, or by any process of
+    the workspace whose ``cache`` file, :attr:`Workspace.digests`, is
+    given).  Each file is opened without blocking and checked to be a
+    regular file no larger than any image of the pixel limit, and exactly
+    its size is read, so no pipe, device or huge file can stall a stage."""
+    known = _load_digests(cache) if cache is not None else {}
+    out, new = [], {}
     for n in names:
         p = folder / n
-        st = p.stat()
-        memo = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
-        digest = _DIGESTS.get(memo)
-        if digest is None:
-            with open(p, "rb") as f:
-                digest = hashlib.file_digest(f, "sha256").hexdigest()
-            _DIGESTS[memo] = digest
+        try:
+            fd = open_regular(p)
+        except OSError as e:
+            raise StageError(f"{printable(p)}: {e.strerror or e}") from None
+        with os.fdopen(fd, "rb") as f:
+            st = os.fstat(fd)
+            memo = [st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns]
+            where = str(p.absolute())
+            digest = _DIGESTS.get(tuple(memo))
+            if digest is None and known.get(where, [None])[:-1] == memo:
+                digest = known[where][-1]
+            if digest is None:
+                if st.st_size > max_bytes(DEFAULT_MAX_PIXELS):
+                    raise StageError(f"{printable(p)}: {st.st_size} bytes, more than an image of at most "
+                                     f"{DEFAULT_MAX_PIXELS} pixels can take")
+                h, left = hashlib.sha256(), st.st_size
+                while left > 0 and (block := f.read(min(left, 1 << 20))):
+                    h.update(block)
+                    left -= len(block)
+                digest = h.hexdigest()
+            _DIGESTS[tuple(memo)] = digest
+            if known.get(where) != memo + [digest]:
+                new[where] = memo + [digest]
         out.append((n, st.st_size, digest))
+    if cache is not None and new:
+        _save_digests(cache, new)
     return out
 
 
 _DIGESTS: dict[tuple[int, ...], str] = {}
+
+
+def _load_digests(cache: Path) -> dict[str, list]:
+    """The workspace's digest cache; empty where it is missing or not ours
+    (it only saves reading: a damaged one costs time, never a result)."""
+    try:
+        doc = json.loads(Path(cache).read_text())
+        files = doc["files"] if doc.get("version") == 1 else {}
+        return {k: v for k, v in files.items()
+                if isinstance(v, list) and len(v) == 6 and all(type(x) is int for x in v[:5])
+                and isinstance(v[5], str)}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return {}
+
+
+def _save_digests(cache: Path, new: dict[str, list]) -> None:
+    try:
+        with FolderLock(cache.parent, ".digests.lock", wait=True):
+            files = _load_digests(cache)
+            files.update(new)
+            write_json(cache, {"version": 1, "files": files})
+    except OSError:  # a cache that cannot be written costs time on the next run, nothing else
+        pass
 
 
 # ------------------------------------------------------- workspace stages
@@ -121,7 +171,7 @@ def look(ws: Workspace, images: Path, names: list[str], sfm: R.SfmOptions, log: 
     the GPS pose priors of their EXIF: what choosing pairs and samples
     needs (done once per image set)."""
     db = ws.look
-    key = fingerprint(["look", pycolmap.__version__, listing(images, names), LOOK_SIZE, LOOK_FEATURES,
+    key = fingerprint(["look", pycolmap.__version__, listing(images, names, ws.digests), LOOK_SIZE, LOOK_FEATURES,
                        LOOK_THRESHOLD, sfm.camera_model, sfm.single_camera])
 
     def check(rec: dict) -> str | None:
@@ -195,7 +245,8 @@ def enhance(exp: "Experiment", spec: "VariantSpec") -> StageRun:
     from ..batch import BatchError, run_batch
 
     v = exp.ws.variant(spec.name)
-    key = fingerprint(["enhance", __version__, spec.pipeline, exp.opts.jpeg_quality, listing(exp.images, exp.names)])
+    key = fingerprint(["enhance", __version__, spec.pipeline, exp.opts.jpeg_quality,
+                       listing(exp.images, exp.names, exp.ws.digests)])
 
     def check(rec: dict) -> str | None:
         missing = [n for n in exp.names if not (v.images / n).is_file()]
@@ -222,8 +273,8 @@ def quality(exp: "Experiment", spec: "VariantSpec") -> StageRun:
     v = exp.ws.variant(spec.name)
     image_dir, names = exp.image_dir(spec), exp.names_of(spec)
     against = exp.images if spec.kind == "enhanced" else None
-    key = fingerprint(["quality", __version__, listing(image_dir, names),
-                       None if against is None else listing(against, names)])
+    key = fingerprint(["quality", __version__, listing(image_dir, names, exp.ws.digests),
+                       None if against is None else listing(against, names, exp.ws.digests)])
 
     def check(rec: dict) -> str | None:
         q = rec.get("quality")
@@ -247,7 +298,8 @@ def extract(exp: "Experiment", spec: "VariantSpec") -> StageRun:
     image_dir, names = exp.image_dir(spec), exp.names_of(spec)
     sfm = exp.sfm(spec)
     # the images by their content only, so a moved workspace or a survey copied again resumes
-    key = fingerprint(["extract", pycolmap.__version__, listing(image_dir, names), sfm.fields("extract")])
+    key = fingerprint(["extract", pycolmap.__version__, listing(image_dir, names, exp.ws.digests),
+                       sfm.fields("extract")])
 
     def check(rec: dict) -> str | None:
         held = R.database_images(v.database)
@@ -307,7 +359,8 @@ def mapping(exp: "Experiment", spec: "VariantSpec", seed: int, matched: StageRun
     sfm = exp.sfm(spec)
     image_dir, names = exp.image_dir(spec), exp.names_of(spec)
     colour_from = str(exp.images) if spec.kind == "enhanced" and exp.opts.colours == "original" else ""
-    # the originals' content is in the fingerprint already, through the enhance stage's: not their path
+    # the originals' content is in the fingerprint already, through the enhance stage's (whose batch knows a
+    # changed original by its content and writes its enhanced image again): not their path
     key = fingerprint(["map", matched.record["fingerprint"], seed, sfm.fields("map"), exp.opts.colours,
                        bool(colour_from)])
     out = v.sparse(seed)

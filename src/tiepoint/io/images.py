@@ -91,14 +91,46 @@ def output_name(path: Path) -> Path:
     return path.with_suffix(".tif") if path.suffix.lower() in RAW_SUFFIXES else path
 
 
-NOT_A_FILE = "not a regular file (a named pipe, a device or a socket): never opened"
+NOT_A_FILE = "not a regular file (a folder, a named pipe, a device or a socket): never read"
 
 
 def max_bytes(max_pixels: int) -> int:
     """The largest file an image of ``max_pixels`` can be: uncompressed at
-    16 bits in four channels, plus 64 MiB of metadata.  A larger file is
-    refused before it is read, so a huge or sparse file costs no memory."""
-    return max_pixels * 8 + (64 << 20)
+    16 bits in eight channels (or four, with a pyramid), plus 64 MiB of
+    metadata.  A larger file is refused before it is read, so a huge or
+    sparse file costs no memory."""
+    return max_pixels * 16 + (64 << 20)
+
+
+class _TooLarge(OSError):
+    pass
+
+
+def open_regular(path: str | os.PathLike) -> int:
+    """A descriptor of ``path`` for reading, or OSError where it is not a
+    regular file.  Opened without blocking, so a named pipe put in a file's
+    place cannot hang the open, and checked on the descriptor itself, so a
+    swap after any earlier check does not matter."""
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise OSError(0, NOT_A_FILE)
+    return fd
+
+
+def read_file(path: str | os.PathLike, limit: int) -> bytes:
+    """The bytes of a regular file of at most ``limit`` bytes: OSError for
+    anything else, and for a file that holds more than its size said when
+    it was opened (one being written, or a /proc file, which says 0)."""
+    fd = open_regular(path)
+    with os.fdopen(fd, "rb") as f:
+        size = os.fstat(fd).st_size
+        if size > limit:
+            raise _TooLarge(size)
+        raw = f.read(size + 1)
+    if len(raw) > size:
+        raise OSError(0, f"holds more than the {size} bytes its size says (still being written?)")
+    return raw
 
 
 def _fail(path: Path, why: str) -> ImageError:
@@ -113,14 +145,10 @@ def read_image(path: str | os.PathLike, max_pixels: int = DEFAULT_MAX_PIXELS) ->
     """
     path = Path(path)
     try:
-        st = path.stat()
-        if not stat.S_ISREG(st.st_mode):  # a named pipe would block the open, a device read without end
-            raise _fail(path, NOT_A_FILE)
-        if st.st_size > max_bytes(max_pixels):
-            raise _fail(path, f"{st.st_size} bytes, more than an image of at most {max_pixels} pixels "
-                              f"can take ({max_bytes(max_pixels)} bytes at 16 bits in 4 channels, "
-                              "plus 64 MiB of metadata)")
-        raw = path.read_bytes()
+        raw = read_file(path, max_bytes(max_pixels))
+    except _TooLarge as e:
+        raise _fail(path, f"{e.args[0]} bytes or more, more than an image of at most {max_pixels} pixels can "
+                          f"take ({max_bytes(max_pixels)} bytes: 16 bits in 8 channels, plus 64 MiB)") from None
     except OSError as e:
         raise _fail(path, e.strerror or str(e)) from None
     if not raw:
@@ -584,6 +612,11 @@ def _umask() -> int:
 
 
 _UMASK = _umask()
+
+
+def folder_mode() -> int:
+    """The mode of a folder made as ``mkdir`` makes one (under the umask)."""
+    return 0o777 & ~_UMASK
 
 
 def write_atomic(path: str | os.PathLike, data: bytes) -> None:

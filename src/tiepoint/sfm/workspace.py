@@ -154,6 +154,11 @@ class Workspace(Ledger):
         return self.root / "look.db"
 
     @property
+    def digests(self) -> Path:
+        """The SHA-256 of each image file the stages read, by its inode and times (a cache)."""
+        return self.root / "digests.json"
+
+    @property
     def vocab_tree(self) -> Path:
         return self.root / "vocab-tree.bin"
 
