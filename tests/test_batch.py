@@ -553,3 +553,23 @@ def test_a_file_larger_than_any_image_of_the_pixel_limit_is_refused_unread(tmp_p
     with pytest.raises(ImageError, match=f"big.jpg: {max_bytes(1000) + 1} bytes or more, more than an image of "
                                          "at most 1000 pixels"):
         read_image(big, max_pixels=1000)
+
+
+def test_an_input_replaced_by_one_of_the_same_size_and_time_is_enhanced_again(tmp_path):
+    """The stat cache took an input of the same size and modification time
+    as the one enhanced before (``cp -p`` of another frame, a tool that keeps
+    times) for it, and kept the old output; the change time, which cannot
+    be set back, now sends it to the hash."""
+    d = tmp_path / "in"
+    d.mkdir()
+    a = np.random.default_rng(0).integers(0, 255, (64, 64, 3), dtype=np.uint8)
+    Image.fromarray(a).save(d / "a.tif")  # uncompressed: other pixels, the same size
+    run_batch(d, tmp_path / "out", "he", jobs=1)
+    first = (tmp_path / "out" / "a.tif").read_bytes()
+    st = (d / "a.tif").stat()
+    Image.fromarray(255 - a).save(d / "a.tif")
+    os.utime(d / "a.tif", ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert ((d / "a.tif").stat().st_size, (d / "a.tif").stat().st_mtime_ns) == (st.st_size, st.st_mtime_ns)
+    s = run_batch(d, tmp_path / "out", "he", jobs=1)
+    assert (s.done, s.skipped) == (1, 0)
+    assert (tmp_path / "out" / "a.tif").read_bytes() != first
