@@ -116,11 +116,27 @@ def test_full_candidates_are_the_original_the_top_and_the_control():
 
 
 def test_sample_image_size_is_half_the_full_runs_within_bounds():
-    assert sample_image_size(3200) == 1600  # the default run: 1600 px
-    assert sample_image_size(800) == 400  # copr's validation
+    assert sample_image_size(3200) == 1600  # the default run, images of unknown size: 1600 px
+    assert sample_image_size(3200, 6000) == 1600  # a 24 MP camera at the default run
+    assert sample_image_size(800, 4272) == 400  # copr's validation: COLMAP reads them at 800 px
+    assert sample_image_size(3200, 500) == 256  # lom: 250 px would be below the floor
+    assert sample_image_size(3200, 640) == 320  # the demo survey
     assert sample_image_size(1000) == 500
-    assert sample_image_size(600) == 400  # not below the floor
-    assert sample_image_size(300) == 300  # nor above the full run's own size
+    assert sample_image_size(400) == 256  # not below the floor
+    assert sample_image_size(3200, 200) == 200  # nor above the size the full run reads them at
+    assert sample_image_size(180) == 180
+
+
+def test_long_side_reads_headers_and_passes_over_what_it_cannot_read(tmp_path):
+    from PIL import Image
+
+    from tiepoint.experiment.tune import long_side
+
+    Image.new("RGB", (320, 480)).save(tmp_path / "portrait.jpg")
+    Image.new("RGB", (640, 100)).save(tmp_path / "wide.png")
+    (tmp_path / "broken.jpg").write_bytes(b"\xff\xd8 not much")
+    assert long_side(tmp_path, ["portrait.jpg", "wide.png", "broken.jpg"]) == 640
+    assert long_side(tmp_path, ["broken.jpg"]) is None
 
 
 def test_a_ranking_where_nothing_reconstructed_is_no_answer():
@@ -163,23 +179,23 @@ def test_tune_ranks_a_survey_where_the_answer_is_known(survey, tmp_path):
 
 @pytest.mark.slow
 def test_sample_features_are_taken_at_the_sample_image_size(survey, tmp_path):
-    """The survey's 640 x 480 images: at the default (half of 3200 px) the
-    sample is used at its own size; --sample-image-size 320 halves it, so
-    every candidate finds fewer features (COLMAP keeps the cameras and
+    """The survey's 640 x 480 images: at the default the sample is read at
+    half their size, 320 px; --sample-image-size 640 reads it whole, and
+    every candidate finds more features (COLMAP keeps the cameras and
     keypoints in the images' own pixels)."""
     cmd = [sys.executable, "-m", "tiepoint", "tune", str(survey.dark), str(tmp_path / "ws"), "--methods", "clahe",
            "--sample", "4", "--patch", "4", "--no-refine", "--jobs", "2", "--json"]
-    small = subprocess.run(cmd + ["--sample-image-size", "320"], capture_output=True, text=True, timeout=900)
+    small = subprocess.run(cmd, capture_output=True, text=True, timeout=900)  # the default
     assert small.returncode == 0, small.stderr
     doc = json.loads(small.stdout)
     assert doc["sample"]["image_size"] == 320 and "features at up to 320 px" in small.stderr
     assert doc["options"]["sfm"]["max_image_size"] == 3200  # what the full run would use is kept
     assert len(doc["ranking"]) == 5
-    whole = subprocess.run(cmd[:5] + [str(tmp_path / "whole")] + cmd[6:], capture_output=True, text=True,
-                           timeout=900)
+    whole = subprocess.run(cmd[:5] + [str(tmp_path / "whole")] + cmd[6:] + ["--sample-image-size", "640"],
+                           capture_output=True, text=True, timeout=900)
     assert whole.returncode == 0, whole.stderr
     full = json.loads(whole.stdout)
-    assert full["sample"]["image_size"] == 1600
+    assert full["sample"]["image_size"] == 640
     kp = lambda d: {r["name"]: r["keypoints"] for r in d["ranking"]}
     assert all(kp(doc)[n] < kp(full)[n] for n in kp(doc))  # a quarter of the pixels, fewer features
     bad = subprocess.run(cmd + ["--sample-image-size", "-5"], capture_output=True, text=True, timeout=60)

@@ -13,8 +13,8 @@ sample, instead of reconstructing every candidate in full.
    The pairs to match are the pairs inside each patch.
 3. **Score.** Every candidate is reconstructed on the sample with the full
    run's own options (extraction, matching of the sample pairs, mapping),
-   except that its features are taken at half the full run's size where
-   the images are larger than that (:func:`sample_image_size`), through
+   except that its features are taken at half the size the full run reads
+   the images at (:func:`sample_image_size`), through
    the experiment's stages, in parallel, resumable.  A candidate
    that registers less than 80 % of the images the best one registers in
    the sample loses (:func:`rank`); the rest are ranked by the features
@@ -35,6 +35,7 @@ they win sparse ones), nor georeferencing accuracy.
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -44,7 +45,7 @@ import numpy as np
 import pycolmap
 
 from .. import __version__
-from ..io.images import list_images
+from ..io.images import list_images, open_regular
 from ..methods import METHODS, resolve
 from ..sfm import pairs as P
 from ..sfm import reconstruct as R
@@ -54,9 +55,9 @@ from .compare import Experiment, ExperimentError, ExperimentOptions, WorkFailed,
 from .results import TUNE_GATE
 
 SWEEP = (0.004, 0.002, 0.001)
-TUNE_VERSION = 3  # bump when the sample or the score would change
+TUNE_VERSION = 4  # bump when the sample or the score would change
 #: the smallest size (longest side, px) the sample's features are taken at by default
-SAMPLE_IMAGE_FLOOR = 400
+SAMPLE_IMAGE_FLOOR = 256
 #: the smallest --sample-image-size accepted: below it SIFT finds next to nothing
 SAMPLE_IMAGE_MIN = 64
 
@@ -173,16 +174,34 @@ def sample_size(n: int) -> int:
     return min(n, max(12, min(24, round(n / 4))))
 
 
-def sample_image_size(max_image_size: int) -> int:
+def sample_image_size(max_image_size: int, long_side: int | None = None) -> int:
     """The longest side (px) the sample's features are taken at by default:
-    half the full run's ``max_image_size``, but not below
-    :data:`SAMPLE_IMAGE_FLOOR` nor above the full run's.  COLMAP only ever
-    shrinks, so images already smaller are used as they are: on lom (500 px
-    images, 3200 px runs) nothing changes.  On copr (4272 px images, 800 px
-    runs), with the sample at 400 px, tune cost 0.07 to 0.08 of the full
-    compare's wall time instead of 0.16, and its pick was the best full
-    variant for three seeds (docs/tune.md)."""
-    return min(max_image_size, max(SAMPLE_IMAGE_FLOOR, max_image_size // 2))
+    half the size the full run reads the images at (``max_image_size``, or
+    the images' own ``long_side`` where that is smaller: COLMAP only ever
+    shrinks), but not below :data:`SAMPLE_IMAGE_FLOOR` nor above the full
+    run's own size.  Measured on nine sets (docs/tune.md, "Goals"): copr
+    (4272 px images, 800 px runs) at 400 px, lom (500 px) at 256 px and the
+    demo survey (640 px) at 320 px, where it cut the cost of ``tune`` by
+    half or more against a sample at the full run's size, with the same
+    registration and about the same share of the best full variant's
+    points."""
+    full = min(max_image_size, long_side) if long_side else max_image_size
+    return min(full, max(SAMPLE_IMAGE_FLOOR, full // 2))
+
+
+def long_side(images: Path, names: list[str]) -> int | None:
+    """The longest side (px) among the images ``names``, from their headers
+    (None where none can be read)."""
+    from PIL import Image
+
+    sides = []
+    for n in names:
+        try:
+            with os.fdopen(open_regular(images / n), "rb") as f, Image.open(f) as im:
+                sides.append(max(im.size))
+        except Exception:  # an unreadable header: the full run will say what is wrong with the file
+            continue
+    return max(sides) if sides else None
 
 
 def _patch_pairs(patches: list[list[str]]) -> list[tuple[str, str]]:
@@ -293,7 +312,7 @@ class TuneOptions:
     pipelines: dict[str, str] = field(default_factory=dict)
     sample: int = 0  # images in the sample (0: a quarter of the set, 12 to 24)
     patch: int = 8  # images per patch
-    image_size: int = 0  # longest side (px) of the sample's features; 0: sample_image_size(sfm.max_image_size)
+    image_size: int = 0  # longest side (px) of the sample's features; 0: sample_image_size(...)
     refine: bool = True  # the second round
     jobs: int = 0
     jpeg_quality: int = 95
@@ -327,7 +346,6 @@ def tune(images: str | Path, workspace: str | Path, opts: TuneOptions | None = N
                             f"full run's --max-image-size ({opts.sfm.max_image_size}), not {opts.image_size}")
         # tune.json is the answer of the last tune that finished: not of this one until it does
         ws.tune_json.unlink(missing_ok=True)
-        px = opts.image_size or sample_image_size(opts.sfm.max_image_size)
         positions: dict[str, np.ndarray] = {}
         neighbours = None
         frames = R.choose_matcher(names, False, opts.sfm.matcher) == "sequential"
@@ -338,6 +356,7 @@ def tune(images: str | Path, workspace: str | Path, opts: TuneOptions | None = N
             if len(positions) != len(names) and not frames:
                 neighbours = S.neighbours(ws, images, names, opts.sfm, max(opts.patch, 10), log)
         sample = choose_sample(names, size, opts.patch, positions, neighbours, frames)
+        px = opts.image_size or sample_image_size(opts.sfm.max_image_size, long_side(images, sample.images))
         pairs_file = ws.pairs(f"tune-{fingerprint(sample.pairs)}")
         if not pairs_file.exists():
             P.write_pairs(pairs_file, sample.pairs)
