@@ -656,7 +656,7 @@ def _add_tune_options(g) -> None:
     g.add_argument("--patch", type=COUNT, default=8, help="images per patch of overlapping images in the sample")
     g.add_argument("--sample-image-size", type=JOBS, default=0, metavar="PX",
                    help="longest side of the sample's features, 0: half the size the full run reads the "
-                        "images at (the smaller of --max-image-size and their own), at least 256")
+                        "images at (the smaller of --max-image-size and their own), at least 256 or that size")
     g.add_argument("--no-refine", action="store_true",
                    help="skip the second round (the best enhancements with a lowered threshold and their "
                         "parameter neighbours)")

@@ -181,8 +181,8 @@ def sample_image_size(max_image_size: int, long_side: int | None = None) -> int:
     shrinks), but not below :data:`SAMPLE_IMAGE_FLOOR` nor above the full
     run's own size.  Measured on nine sets (docs/tune.md, "Goals"): copr
     (4272 px images, 800 px runs) at 400 px, lom (500 px) at 256 px and the
-    demo survey (640 px) at 320 px, where it cut the cost of ``tune`` by
-    half or more against a sample at the full run's size, with the same
+    demo survey (640 px) at 320 px, where it cut the cost of ``tune`` to
+    0.3 to 0.7 of a sample at the full run's size, with the same
     registration and about the same share of the best full variant's
     points."""
     full = min(max_image_size, long_side) if long_side else max_image_size
