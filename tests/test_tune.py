@@ -130,7 +130,7 @@ def test_sample_image_size_is_half_the_full_runs_within_bounds():
 def test_long_side_reads_headers_and_passes_over_what_it_cannot_read(tmp_path):
     from PIL import Image
 
-    from tiepoint.experiment.tune import long_side
+    from tiepoint.io.images import long_side
 
     Image.new("RGB", (320, 480)).save(tmp_path / "portrait.jpg")
     Image.new("RGB", (640, 100)).save(tmp_path / "wide.png")

@@ -27,7 +27,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import stat
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -38,8 +37,9 @@ from typing import Any, Callable, Iterable
 import numpy as np
 
 from . import __version__
-from .io.images import (DEFAULT_MAX_PIXELS, FORMAT_SUFFIXES, NOT_A_FILE, ImageError, encode_like, list_images,
-                        metadata_blocks, output_name, read_image, scan_images, tiff_ifd0, write_atomic)
+from .io.images import (DEFAULT_MAX_PIXELS, FORMAT_SUFFIXES, NOT_A_FILE, ImageError, encode_like, file_identity,
+                        list_images, metadata_blocks, open_regular, output_name, read_image, scan_images,
+                        sha256_file, tiff_ifd0, write_atomic)
 from .runtime import FolderInUse, FolderLock, die_with_starter
 from .text import printable
 
@@ -265,32 +265,19 @@ def process_file(task: Task, pipeline: str, quality: int, max_pixels: int) -> Ou
 # --------------------------------------------------------------- manifest
 
 
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _stat(path: Path) -> list[int] | None:
-    """What says a file is the one hashed before: its inode and device, size,
-    and both times (the change time cannot be set back, so a file replaced by
-    another of the same size and modification time is hashed again)."""
+    """The file's identity (:func:`file_identity`), or None where it is gone."""
     try:
-        st = path.stat()
+        return file_identity(path.stat())
     except OSError:
         return None
-    return [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino, st.st_dev]
 
 
 def _state_text(path: Path) -> str:
     """A state file's text; OSError for anything but a regular file (a
     device or a pipe put in its place would never end)."""
-    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    fd = open_regular(path)
     with os.fdopen(fd, "rb") as f:
-        if not stat.S_ISREG(os.fstat(fd).st_mode):
-            raise OSError(f"{path}: not a regular file")
         return f.read().decode("utf-8", "replace")
 
 
@@ -345,7 +332,7 @@ class Manifest:
             return False
         if self.stats.get(rel) == now:
             return True
-        if _sha256_file(src) == entry["input_sha256"] and _sha256_file(dst) == entry["output_sha256"]:
+        if sha256_file(src) == entry["input_sha256"] and sha256_file(dst) == entry["output_sha256"]:
             self.stats[rel] = now
             self._stats_changed = True  # the same files, touched (copied again, their mode changed)
             return True

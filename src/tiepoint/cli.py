@@ -512,7 +512,7 @@ def cmd_georeference(args: argparse.Namespace) -> int:
         raise UsageError(f"--images {args.images}: not a folder")
     if args.gcp_list is None and not args.images:
         raise UsageError("without a GCP_LIST, --images is needed: the model is georeferenced to their EXIF GPS")
-    gcp = None
+    gcp, control, checks = None, [], []
     if args.gcp_list is not None:
         try:
             gcp = parse_gcp(args.gcp_list)
@@ -535,8 +535,7 @@ def cmd_georeference(args: argparse.Namespace) -> int:
         if (out / "model").exists() and "model" not in _geo_written(out):
             raise UsageError(f"--out {out}: its model/ was not written by tiepoint georeference; choose another "
                              "folder, or remove it")
-        return _georeference(args, out, rec, gcp, control if gcp is not None else [],
-                             checks if gcp is not None else [])
+        return _georeference(args, out, rec, gcp, control, checks)
     finally:
         lock.release()
 
@@ -571,7 +570,7 @@ def _georeference(args: argparse.Namespace, out: Path, rec, gcp, control: list[s
     from .geo import gps
     from .geo.georeference import GeoError, georeference
     from .geo.raster import dsm_and_ortho
-    from .io.images import folder_mode, write_atomic
+    from .io.images import replace_folder, write_atomic
     from .sfm.workspace import write_json
 
     try:
@@ -594,10 +593,10 @@ def _georeference(args: argparse.Namespace, out: Path, rec, gcp, control: list[s
     # new one is written last, so an interrupted run leaves no folder that claims a result it does not hold.
     # Only what an earlier run of this command wrote (its marker says what) is ever removed.
     marker, ours = out / GEO_MARKER, _geo_written(out)
-    for left in out.glob(".tiepoint-model-*"):  # a killed run's (this run holds the folder's lock)
-        shutil.rmtree(left, ignore_errors=True)
-    part = Path(tempfile.mkdtemp(prefix=".tiepoint-model-", dir=out))
-    os.chmod(part, folder_mode())  # mkdtemp's folder is the owner's alone; the model is as any output
+    for left in [*out.glob(".tiepoint-model-*"), *out.glob(".tiepoint-old-*")]:  # a killed run's (this run
+        shutil.rmtree(left, ignore_errors=True)  # holds the folder's lock)
+    part = out / ".tiepoint-model-part"
+    part.mkdir()
     written = ["model", record.name] + (list(GEO_RASTERS) if args.images else [])
     try:
         geo.write(part)
@@ -605,14 +604,7 @@ def _georeference(args: argparse.Namespace, out: Path, rec, gcp, control: list[s
             if name in ours:
                 (out / name).unlink(missing_ok=True)
         write_atomic(marker, json.dumps(sorted(ours | set(written))).encode())
-        old = out / "model"
-        aside = None
-        if old.exists() or old.is_symlink():
-            aside = Path(tempfile.mkdtemp(prefix=".tiepoint-model-old-", dir=out))
-            old.rename(aside / "model")
-        part.rename(old)
-        if aside is not None:
-            shutil.rmtree(aside, ignore_errors=True)
+        replace_folder(part, out / "model")
     finally:
         shutil.rmtree(part, ignore_errors=True)
     if args.images:

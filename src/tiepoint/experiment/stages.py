@@ -27,7 +27,6 @@ cluster.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import time
@@ -40,7 +39,8 @@ import pycolmap
 
 from .. import __version__
 from ..io.colmap_arrays import load_points, ply_counts
-from ..io.images import DEFAULT_MAX_PIXELS, ImageError, list_images, max_bytes, open_regular, read_image
+from ..io.images import (DEFAULT_MAX_PIXELS, ImageError, file_identity, list_images, max_bytes, open_regular,
+                         read_image, sha256_open)
 from ..metrics import metrics
 from ..runtime import FolderLock
 from ..sfm import pairs as P
@@ -114,7 +114,7 @@ def listing(folder: Path, names: list[str], cache: Path | None = None) -> list[t
             raise StageError(f"{printable(p)}: {e.strerror or e}") from None
         with os.fdopen(fd, "rb") as f:
             st = os.fstat(fd)
-            memo = [st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns]
+            memo = file_identity(st)
             where = str(p.absolute())
             digest = _DIGESTS.get(tuple(memo))
             if digest is None and known.get(where, [None])[:-1] == memo:
@@ -123,11 +123,7 @@ def listing(folder: Path, names: list[str], cache: Path | None = None) -> list[t
                 if st.st_size > max_bytes(DEFAULT_MAX_PIXELS):
                     raise StageError(f"{printable(p)}: {st.st_size} bytes, more than an image of at most "
                                      f"{DEFAULT_MAX_PIXELS} pixels can take")
-                h, left = hashlib.sha256(), st.st_size
-                while left > 0 and (block := f.read(min(left, 1 << 20))):
-                    h.update(block)
-                    left -= len(block)
-                digest = h.hexdigest()
+                digest = sha256_open(f, st.st_size)
             _DIGESTS[tuple(memo)] = digest
             if known.get(where) != memo + [digest]:
                 new[where] = memo + [digest]

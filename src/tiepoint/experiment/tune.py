@@ -35,7 +35,6 @@ they win sparse ones), nor georeferencing accuracy.
 from __future__ import annotations
 
 import math
-import os
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -45,7 +44,7 @@ import numpy as np
 import pycolmap
 
 from .. import __version__
-from ..io.images import list_images, open_regular
+from ..io.images import list_images, long_side
 from ..methods import METHODS, resolve
 from ..sfm import pairs as P
 from ..sfm import reconstruct as R
@@ -174,10 +173,10 @@ def sample_size(n: int) -> int:
     return min(n, max(12, min(24, round(n / 4))))
 
 
-def sample_image_size(max_image_size: int, long_side: int | None = None) -> int:
+def sample_image_size(max_image_size: int, side: int | None = None) -> int:
     """The longest side (px) the sample's features are taken at by default:
     half the size the full run reads the images at (``max_image_size``, or
-    the images' own ``long_side`` where that is smaller: COLMAP only ever
+    the images' own longest ``side`` where that is smaller: COLMAP only ever
     shrinks), but not below :data:`SAMPLE_IMAGE_FLOOR` nor above the full
     run's own size.  Measured on nine sets (docs/tune.md, "Goals"): copr
     (4272 px images, 800 px runs) at 400 px, lom (500 px) at 256 px and the
@@ -185,23 +184,8 @@ def sample_image_size(max_image_size: int, long_side: int | None = None) -> int:
     0.3 to 0.7 of a sample at the full run's size, with the same
     registration and about the same share of the best full variant's
     points."""
-    full = min(max_image_size, long_side) if long_side else max_image_size
+    full = min(max_image_size, side) if side else max_image_size
     return min(full, max(SAMPLE_IMAGE_FLOOR, full // 2))
-
-
-def long_side(images: Path, names: list[str]) -> int | None:
-    """The longest side (px) among the images ``names``, from their headers
-    (None where none can be read)."""
-    from PIL import Image
-
-    sides = []
-    for n in names:
-        try:
-            with os.fdopen(open_regular(images / n), "rb") as f, Image.open(f) as im:
-                sides.append(max(im.size))
-        except Exception:  # an unreadable header: the full run will say what is wrong with the file
-            continue
-    return max(sides) if sides else None
 
 
 def _patch_pairs(patches: list[list[str]]) -> list[tuple[str, str]]:

@@ -21,6 +21,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import io
 import os
 import re
@@ -116,6 +117,31 @@ def open_regular(path: str | os.PathLike) -> int:
         os.close(fd)
         raise OSError(0, NOT_A_FILE)
     return fd
+
+
+def file_identity(st: os.stat_result) -> list[int]:
+    """What says a file is the one seen before: its device and inode, size,
+    and both times (the change time cannot be set back, so a file replaced
+    by another of the same size and modification time is not the same)."""
+    return [st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns]
+
+
+def sha256_open(f, size: int) -> str:
+    """SHA-256 of the first ``size`` bytes of the open file ``f`` (fewer
+    where it ends first), read in blocks of 1 MiB."""
+    h, left = hashlib.sha256(), size
+    while left > 0 and (block := f.read(min(left, 1 << 20))):
+        h.update(block)
+        left -= len(block)
+    return h.hexdigest()
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """SHA-256 of a regular file as large as it is when opened (OSError for
+    anything but a regular file: see :func:`open_regular`)."""
+    fd = open_regular(path)
+    with os.fdopen(fd, "rb") as f:
+        return sha256_open(f, os.fstat(fd).st_size)
 
 
 def read_file(path: str | os.PathLike, limit: int) -> bytes:
@@ -614,9 +640,22 @@ def _umask() -> int:
 _UMASK = _umask()
 
 
-def folder_mode() -> int:
-    """The mode of a folder made as ``mkdir`` makes one (under the umask)."""
-    return 0o777 & ~_UMASK
+def replace_folder(part: str | os.PathLike, final: str | os.PathLike) -> None:
+    """Put the complete folder ``part`` in the place of ``final`` (a folder,
+    a file, a link or nothing), the folder's own ``write_atomic``: the old
+    one is moved aside first (into ``.tiepoint-old-*`` beside it) and
+    removed last, so an interruption leaves the old one or the new one in
+    place, or, between the two renames, the old one aside."""
+    import shutil
+
+    final = Path(final)
+    aside = None
+    if final.exists() or final.is_symlink():
+        aside = Path(tempfile.mkdtemp(prefix=".tiepoint-old-", dir=final.parent))
+        final.rename(aside / final.name)
+    Path(part).rename(final)
+    if aside is not None:
+        shutil.rmtree(aside, ignore_errors=True)
 
 
 def write_atomic(path: str | os.PathLike, data: bytes) -> None:
@@ -683,6 +722,19 @@ def scan_images(folder: str | os.PathLike) -> tuple[list[Path], list[tuple[Path,
             elif suffix in VIDEO_SUFFIXES:
                 not_read.append((Path(root) / name, "a video (tiepoint frames extracts its frames)"))
     return images, sorted(not_read)
+
+
+def long_side(folder: str | os.PathLike, names: list[str]) -> int | None:
+    """The longest side (px) among the images ``names`` of ``folder``, from
+    their headers (None where none can be read)."""
+    sides = []
+    for n in names:
+        try:
+            with os.fdopen(open_regular(Path(folder) / n), "rb") as f, Image.open(f) as im:
+                sides.append(max(im.size))
+        except Exception:  # an unreadable header: whatever reads the file whole will say what is wrong
+            continue
+    return max(sides) if sides else None
 
 
 def list_images(folder: str | os.PathLike) -> list[Path]:

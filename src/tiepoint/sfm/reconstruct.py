@@ -19,6 +19,7 @@ import numpy as np
 import pycolmap
 
 from ..io.colmap_arrays import model_problem
+from ..io.images import replace_folder
 
 COLMAP_PEAK_THRESHOLD = 0.02 / 3  # COLMAP's SIFT default, 0.00667
 CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "OPENCV_FISHEYE",
@@ -243,9 +244,7 @@ def mapping(database: Path, image_dir: Path, out_dir: Path, opts: SfmOptions, se
         d = out_dir / str(i)
         d.mkdir()
         r.write(d)
-    if final.exists():
-        shutil.rmtree(final)
-    out_dir.replace(final)
+    replace_folder(out_dir, final)
     return models
 
 
