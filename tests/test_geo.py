@@ -404,6 +404,7 @@ def test_cli_georeference_rerun_leaves_only_its_own_results(tmp_path, model_dir,
                                                                 "orthophoto.tif"]))
     (out / ".tiepoint-model-k1ll3d").mkdir()
     (out / ".tiepoint-model-k1ll3d" / "cameras.bin").write_bytes(b"\x01")
+    (out / ".tiepoint-k1ll3d.part").write_text('{"rmse')  # a record cut by a kill (found by killing it at 3.8 s)
     (out / "notes.txt").write_text("the user's")
     assert main(["georeference", str(model_dir), str(gcp), "--check", "gcp05", "--out", str(out)]) == 0
     capsys.readouterr()

@@ -38,8 +38,8 @@ import numpy as np
 
 from . import __version__
 from .io.images import (DEFAULT_MAX_PIXELS, FORMAT_SUFFIXES, NOT_A_FILE, ImageError, encode_like, file_identity,
-                        list_images, metadata_blocks, open_regular, output_name, read_image, scan_images,
-                        sha256_file, tiff_ifd0, write_atomic)
+                        list_images, metadata_blocks, open_regular, output_name, read_image, remove_stale_parts,
+                        scan_images, sha256_file, tiff_ifd0, write_atomic)
 from .runtime import FolderInUse, FolderLock, die_with_starter
 from .text import printable
 
@@ -394,23 +394,6 @@ class Manifest:
             (self.dir / "journal.jsonl").unlink()
         except FileNotFoundError:
             pass
-
-
-def remove_stale_parts(root: Path) -> int:
-    """Delete temporary files an interrupted run left (``.tiepoint-*.part``).
-    Only for the holder of the folder's lock: another run's are in flight."""
-    n = 0
-    if not Path(root).is_dir():
-        return 0
-    for dirpath, _, files in os.walk(root):
-        for name in files:
-            if name.startswith(".tiepoint-") and name.endswith(".part"):
-                try:
-                    os.unlink(os.path.join(dirpath, name))
-                    n += 1
-                except OSError:
-                    pass
-    return n
 
 
 # ------------------------------------------------------------------ batch

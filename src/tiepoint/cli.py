@@ -570,7 +570,7 @@ def _georeference(args: argparse.Namespace, out: Path, rec, gcp, control: list[s
     from .geo import gps
     from .geo.georeference import GeoError, georeference
     from .geo.raster import dsm_and_ortho
-    from .io.images import replace_folder, write_atomic
+    from .io.images import remove_stale_parts, replace_folder, write_atomic
     from .sfm.workspace import write_json
 
     try:
@@ -595,6 +595,7 @@ def _georeference(args: argparse.Namespace, out: Path, rec, gcp, control: list[s
     marker, ours = out / GEO_MARKER, _geo_written(out)
     for left in [*out.glob(".tiepoint-model-*"), *out.glob(".tiepoint-old-*")]:  # a killed run's (this run
         shutil.rmtree(left, ignore_errors=True)  # holds the folder's lock)
+    remove_stale_parts(out)  # and its half-written record
     part = out / ".tiepoint-model-part"
     part.mkdir()
     written = ["model", record.name] + (list(GEO_RASTERS) if args.images else [])

@@ -640,6 +640,24 @@ def _umask() -> int:
 _UMASK = _umask()
 
 
+def remove_stale_parts(root: str | os.PathLike) -> int:
+    """Delete the temporary files (``.tiepoint-*.part``) of :func:`write_atomic`
+    that an interrupted run left under ``root``.  Only for the holder of the
+    folder's lock: another run's are in flight."""
+    n = 0
+    if not Path(root).is_dir():
+        return 0
+    for dirpath, _, files in os.walk(root):
+        for name in files:
+            if name.startswith(".tiepoint-") and name.endswith(".part"):
+                try:
+                    os.unlink(os.path.join(dirpath, name))
+                    n += 1
+                except OSError:
+                    pass
+    return n
+
+
 def replace_folder(part: str | os.PathLike, final: str | os.PathLike) -> None:
     """Put the complete folder ``part`` in the place of ``final`` (a folder,
     a file, a link or nothing), the folder's own ``write_atomic``: the old
