@@ -72,21 +72,34 @@ def test_small_sets_are_sampled_whole():
     assert s.how == "all" and s.images == sorted(names) and len(s.pairs) == 45
 
 
-def test_rank_gates_on_registration_then_orders_by_keypoints_times_observations():
+def test_rank_gates_on_registration_then_orders_by_keypoints():
     rows = [{"name": "a", "registered": 10, "keypoints": 1000, "observations": 900},
-            {"name": "b", "registered": 12, "keypoints": 500, "observations": 100},
+            {"name": "b", "registered": 12, "keypoints": 700, "observations": 2000},  # the most tie points
             {"name": "c", "registered": 12, "keypoints": 800, "observations": 400},
             {"name": "d", "registered": 0, "keypoints": 0, "observations": 0},
-            {"name": "e", "registered": 9, "keypoints": 5000, "observations": 5000}]  # 9 < 0.8 x 12: fails the gate
+            {"name": "e", "registered": 5, "keypoints": 5000, "observations": 5000},  # 5 < 0.5 x 12: fails the gate
+            {"name": "f", "registered": 6, "keypoints": 300, "observations": 100}]  # half: passes
     ranked = rank(rows)
-    assert [r["name"] for r in ranked] == ["a", "c", "b", "e", "d"]
-    assert [r["passes"] for r in ranked] == [True, True, True, False, False]
+    assert [r["name"] for r in ranked] == ["a", "c", "b", "f", "e", "d"]  # keypoints x observations: b, a, c
+    assert [r["passes"] for r in ranked] == [True, True, True, True, False, False]
     scores = [r["score"] for r in ranked]
     assert scores == sorted(scores, reverse=True) and scores[-1] == 0 and scores[0] <= 1
-    assert ranked[0]["score"] == pytest.approx((1 + 900_000 / 25_000_000) / 2)  # by hand: 0.518
-    assert ranked[3]["score"] == pytest.approx(0.5)  # the strongest, but below the gate
+    assert ranked[0]["score"] == pytest.approx((1 + 1000 / 5000) / 2)  # by hand: 0.6
+    assert ranked[1]["score"] == pytest.approx((1 + 800 / 5000) / 2)
+    assert ranked[4]["score"] == pytest.approx(0.5)  # the most keypoints, but below the gate
     tie = rank([{"name": n, "registered": 5, "keypoints": 10, "observations": 10} for n in "xy"])
     assert [r["name"] for r in tie] == ["x", "y"]  # ties keep the candidates' order
+    tie = rank([{"name": n, "registered": 5, "keypoints": 10, "observations": o} for n, o in (("x", 10), ("y", 11))])
+    assert [r["name"] for r in tie] == ["y", "x"]  # equal keypoints: the more tie points first
+
+
+def test_keypoints_count_over_every_sample_image():
+    from tiepoint.experiment.tune import sample_keypoints
+
+    assert sample_keypoints({"a": 100, "b": 300}, ["a", "b"]) == 200
+    # an image the candidate lost counts as none found: 400 / 4, not the mean 200 of the two that worked
+    assert sample_keypoints({"a": 100, "b": 300, "x": 9999}, ["a", "b", "c", "d"]) == 100  # x: not a sample image
+    assert sample_keypoints({}, []) == 0
 
 
 def test_candidates_and_the_refine_round():

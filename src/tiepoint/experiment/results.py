@@ -321,10 +321,10 @@ def tables_markdown(doc: dict[str, Any]) -> str:
 
 #: ``tiepoint tune``'s gate: a candidate must register this share of the images that the best one
 #: registers in the sample (:func:`tiepoint.experiment.tune.rank`)
-TUNE_GATE = 0.8
+TUNE_GATE = 0.5
 #: how ``tune`` ranks, in words, for every table and page that shows a ranking
 TUNE_RANKED_BY = (f"those that register at least {100 * TUNE_GATE:.0f} % of the images the best one registers in "
-                  "the sample, by keypoints times tie points (observations), then the rest")
+                  "the sample, by the keypoints they detect per sample image, then the rest")
 
 
 class TuneColumn(NamedTuple):

@@ -16,11 +16,11 @@ sample, instead of reconstructing every candidate in full.
    except that its features are taken at half the size the full run reads
    the images at (:func:`sample_image_size`), through
    the experiment's stages, in parallel, resumable.  A candidate
-   that registers less than 80 % of the images the best one registers in
+   that registers less than half the images the best one registers in
    the sample loses (:func:`rank`); the rest are ranked by the features
-   they detect in the sample times the tie points those give (keypoints x
-   observations), which predicted the full run's 3D points better than the
-   sample's own 3D points (docs/tune.md).
+   they detect in the sample images (keypoints per image), which predicted
+   the full run's 3D points better, and far more steadily from seed to
+   seed, than anything the sample's small models give (docs/tune.md).
 4. **Refine.** The best two enhancements are tried again with the best
    lowered threshold of the sweep and with their parameter neighbours
    (CLAHE's clip, the proposed method without its bilateral filter, AMCE's
@@ -54,7 +54,7 @@ from .compare import Experiment, ExperimentError, ExperimentOptions, WorkFailed,
 from .results import TUNE_GATE
 
 SWEEP = (0.004, 0.002, 0.001)
-TUNE_VERSION = 4  # bump when the sample or the score would change
+TUNE_VERSION = 5  # bump when the sample or the score would change
 #: the smallest size (longest side, px) the sample's features are taken at by default
 SAMPLE_IMAGE_FLOOR = 256
 #: the smallest --sample-image-size accepted: below it SIFT finds next to nothing
@@ -235,7 +235,8 @@ def choose_sample(names: list[str], size: int, patch: int, positions: dict[str, 
 def measure(exp: Experiment, name: str, seed: int, sample: Sample) -> dict[str, Any]:
     """A candidate's measures on the sample: distinct images registered in
     any model, 3D points and tie points of all models, the share of sample
-    pairs with a verified geometry, inliers per verified pair, keypoints."""
+    pairs with a verified geometry, inliers per verified pair, keypoints
+    per sample image (:func:`sample_keypoints`)."""
     v = exp.ws.variant(name)
     models = R.load_models(v.sparse(seed))
     registered = {m.image(i).name for m in models for i in m.reg_image_ids()}
@@ -245,7 +246,16 @@ def measure(exp: Experiment, name: str, seed: int, sample: Sample) -> dict[str, 
     return {"registered": len(registered), "points3D": int(points), "observations": int(obs),
             "models": len(models), "verified_pairs": f.verified_pairs,
             "verified_share": f.verified_pairs / max(len(sample.pairs), 1),
-            "inliers_per_pair": f.matches / max(f.verified_pairs, 1), "keypoints": f.keypoints}
+            "inliers_per_pair": f.matches / max(f.verified_pairs, 1),
+            "keypoints": sample_keypoints(f.keypoints_per_image, sample.images)}
+
+
+def sample_keypoints(per_image: dict[str, int], images: list[str]) -> float:
+    """The score's measure: keypoints per sample image, over every image of
+    the sample, so that an image a candidate lost (not enhanced, not
+    extracted) counts as none found rather than leaving the mean to the
+    images that worked."""
+    return sum(per_image.get(n, 0) for n in images) / max(len(images), 1)
 
 
 GATE = TUNE_GATE  # a candidate must register this share of the images the best one registers in the sample
@@ -254,24 +264,34 @@ GATE = TUNE_GATE  # a candidate must register this share of the images the best 
 def rank(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Rows best first: the candidates that register at least :data:`GATE`
     of the most images any candidate registers in the sample, by
-    ``keypoints x observations`` (features detected in the sample images
-    times tie points in its models), then the rest the same way; ties keep
-    the candidates' order.  Each row gets ``passes`` (the gate) and its
-    ``score``, ``(passes + strength) / 2`` with ``strength`` its product
-    over the best one's, which orders the same way in one number in [0, 1].
+    ``keypoints`` (the mean features detected per sample image), then the
+    rest the same way; equal keypoints go by ``observations`` (tie points
+    of the sample models), then the candidates' order.  Each row gets
+    ``passes`` (the gate) and its ``score``, ``(passes + strength) / 2``
+    with ``strength`` its keypoints over the best one's, which orders the
+    same way in one number in [0, 1].
 
-    Why this and not registered images, then 3D points: on the validation
-    sets (docs/tune.md) a sample's registration is noisy (a dark set whose
-    sample registers 11 of 16 images registers 48 of 48 in full), while the
-    features a preparation finds and the share of them that become tie
-    points carry over to the full block."""
+    Why keypoints, behind a gate of half (docs/tune.md, "Why this score"):
+    a sample's models are noisy (the same 14 images gave one candidate
+    4,641 tie points with one mapping seed and 3,663 with another, and a
+    candidate that registered 10 of 14 sample images with one seed
+    registered 14 with another and every image in full), while the
+    features a preparation finds are a property of the images, the same
+    for every seed where the sample is, and they carry over to the full
+    block.  Every candidate run of the validation that registered half
+    the sample images the best one did registered at least 97 % of what
+    the best full variant registered.  With keypoints times tie points
+    behind 80 % (TUNE_VERSION 2 to 4) the seeds agreed on 3 of 9 sets;
+    with this rule on all 9 and a held-out tenth, the pick within 95 %
+    of the best full variant's points on 9 of the 10."""
     best = max((r["registered"] for r in rows), default=0)
-    strength = [r["keypoints"] * r["observations"] for r in rows]
+    strength = [float(r["keypoints"]) for r in rows]
     top = max(strength, default=0)
     for r, x in zip(rows, strength):
         r["passes"] = bool(r["registered"] >= GATE * best)
         r["score"] = (int(r["passes"]) + (x / top if top else 0.0)) / 2
-    order = sorted(range(len(rows)), key=lambda i: (not rows[i]["passes"], -strength[i], i))
+    order = sorted(range(len(rows)), key=lambda i: (not rows[i]["passes"], -strength[i],
+                                                    -rows[i].get("observations", 0), i))
     return [rows[i] for i in order]
 
 
