@@ -102,6 +102,31 @@ def test_keypoints_count_over_every_sample_image():
     assert sample_keypoints({}, []) == 0
 
 
+def test_a_ranking_near_the_extraction_limit_is_flagged():
+    from tiepoint.experiment.tune import near_limit
+
+    rows = [{"keypoints": 6000.0}, {"keypoints": 6143.9}]
+    assert near_limit(rows, 8192) is None  # below 0.75 x 8192 = 6144
+    rows.append({"keypoints": 6144.0})
+    w = near_limit(rows, 8192)
+    assert "6,144 keypoints per image" in w and "--max-features 8,192" in w and "compare --auto" in w
+    assert near_limit([{"keypoints": 8815.0}], 8192)  # SIFT's second orientations pass the limit: brighton
+    assert near_limit([], 8192) is None and near_limit(rows, 0) is None
+
+
+def test_the_report_shows_a_tunes_warnings():
+    from tiepoint.experiment.results import tune_markdown
+
+    tuned = {"sample": {"how": "all", "patches": [["a", "b", "c"]], "images": ["a", "b", "c"], "of": 3, "pairs": 3},
+             "seconds": 1.0, "ranking": [{"name": "original", "peak_threshold": 0.0067, "registered": 3,
+                                         "keypoints": 8000, "observations": 10, "points3D": 5, "score": 1.0}],
+             "warnings": ["the sample's features are near the extraction's limit"]}
+    text = "\n".join(tune_markdown(tuned))
+    assert "Warning: the sample's features are near the extraction's limit." in text
+    assert "Warning" not in "\n".join(tune_markdown({**tuned, "warnings": []}))
+    assert "Warning" not in "\n".join(tune_markdown({k: v for k, v in tuned.items() if k != "warnings"}))
+
+
 def test_candidates_and_the_refine_round():
     first = first_round()
     names = [c.name for c in first]
@@ -187,6 +212,7 @@ def test_tune_ranks_a_survey_where_the_answer_is_known(survey, tmp_path):
     assert doc["choice"]["name"] == "clahe" and doc["choice"]["pipeline"].startswith("clahe")
     assert doc["ranking"][-1]["registered"] < 3
     assert len(doc["sample"]["images"]) == 8 and doc["sample"]["of"] == 12 and doc["seconds"] > 0
+    assert doc["warnings"] == []  # a few hundred keypoints per image, far from --max-features
     assert "choice: clahe" in r.stderr and "SIFT peak threshold" in r.stderr
 
 
@@ -222,6 +248,13 @@ def test_sample_features_are_taken_at_the_sample_image_size(survey, tmp_path):
     none = subprocess.run(cmd + ["--sample-image-size", "64"], capture_output=True, text=True, timeout=900)
     assert none.returncode == 1 and "no candidate reconstructed the sample" in none.stderr
     assert none.stdout == "" and not (tmp_path / "ws" / "tune.json").exists()
+    # a --max-features the sample's features reach: the ranking is flagged, in the log and in tune.json
+    capped = subprocess.run(cmd + ["--max-features", "64"], capture_output=True, text=True, timeout=900)
+    assert capped.returncode == 0, capped.stderr
+    flagged = json.loads(capped.stdout)
+    assert flagged["warnings"] and "near the extraction's limit" in flagged["warnings"][0]
+    assert "tune: warning: the sample's features are near the extraction's limit" in capped.stderr
+    assert all(r["keypoints"] <= 2 * 64 for r in flagged["ranking"])  # the limit, with second orientations
 
 
 @pytest.mark.slow

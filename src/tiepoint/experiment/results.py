@@ -389,6 +389,8 @@ def tune_markdown(tuned: dict[str, Any], check: dict[str, Any] | None = None) ->
     """The tune's ranking on its sample, and how the full runs bore it out."""
     lines = ["## Tune: the automatic choice", "", tune_sample(tuned) + " The score predicts registered images and "
              "sparse 3D points of the full run, not dense points.", ""] + tune_table(tuned, check)
+    for w in tuned.get("warnings", []):
+        lines += ["", f"Warning: {w}."]
     if check:
         lines += ["", tune_verdict(check), ""]
     return lines

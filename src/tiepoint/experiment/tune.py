@@ -59,6 +59,9 @@ TUNE_VERSION = 5  # bump when the sample or the score would change
 SAMPLE_IMAGE_FLOOR = 256
 #: the smallest --sample-image-size accepted: below it SIFT finds next to nothing
 SAMPLE_IMAGE_MIN = 64
+#: keypoints per sample image, as a share of --max-features, from which the score is near the
+#: extraction's limit and separates the candidates little (docs/tune.md, "What keypoints cannot see")
+NEAR_LIMIT = 0.75
 
 #: parameter neighbours of each registry method, tried in the refine round
 NEIGHBOURS: dict[str, list[tuple[str, str]]] = {
@@ -268,8 +271,8 @@ def rank(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     rest the same way; equal keypoints go by ``observations`` (tie points
     of the sample models), then the candidates' order.  Each row gets
     ``passes`` (the gate) and its ``score``, ``(passes + strength) / 2``
-    with ``strength`` its keypoints over the best one's, which orders the
-    same way in one number in [0, 1].
+    with ``strength`` its keypoints over the most any candidate detects,
+    which orders the same way in one number in [0, 1].
 
     Why keypoints, behind a gate of half (docs/tune.md, "Why this score"):
     a sample's models are noisy (the same 14 images gave one candidate
@@ -282,8 +285,10 @@ def rank(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     the sample images the best one did registered at least 97 % of what
     the best full variant registered.  With keypoints times tie points
     behind 80 % (TUNE_VERSION 2 to 4) the seeds agreed on 3 of 9 sets;
-    with this rule on all 9 and a held-out tenth, the pick within 95 %
-    of the best full variant's points on 9 of the 10."""
+    with this rule on all 9 and on two held out, the pick within 95 % of
+    the best full variant's points on 8 of the 9 and on one of the two
+    (where features near the extraction's limit, :func:`near_limit`,
+    separate the candidates little)."""
     best = max((r["registered"] for r in rows), default=0)
     strength = [float(r["keypoints"]) for r in rows]
     top = max(strength, default=0)
@@ -293,6 +298,23 @@ def rank(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     order = sorted(range(len(rows)), key=lambda i: (not rows[i]["passes"], -strength[i],
                                                     -rows[i].get("observations", 0), i))
     return [rows[i] for i in order]
+
+
+def near_limit(ranked: list[dict[str, Any]], max_features: int) -> str | None:
+    """Where the most keypoints any candidate found per sample image reach
+    :data:`NEAR_LIMIT` of the extraction's limit, a warning: the counts are
+    then bounded by ``max_features`` more than by the images, and the
+    ranking says little.  On the nine validation sets the most was 3,807
+    (46 % of 8,192, a sample at full size); on brighton, held out, 8,045
+    darkened and 8,815 as it is (SIFT's second orientations pass the
+    limit), where the picks had 96 and 89 % of the best full variant's
+    points and the rankings did not follow the full runs' order."""
+    most = max((float(r["keypoints"]) for r in ranked), default=0.0)
+    if max_features <= 0 or most < NEAR_LIMIT * max_features:
+        return None
+    return (f"the sample's features are near the extraction's limit ({most:,.0f} keypoints per image, "
+            f"--max-features {max_features:,}), so they separate the candidates little: a check in full "
+            f"(compare --auto) tells more than this ranking")
 
 
 def answered(ranked: list[dict[str, Any]], sample: Sample) -> None:
@@ -379,12 +401,16 @@ def tune(images: str | Path, workspace: str | Path, opts: TuneOptions | None = N
                 rounds.append([c.name for c in extra])
                 ranked = _score(images, ws, scoring, sample, pairs_file, cands, log)
         best = ranked[0]
+        warning = near_limit(ranked, opts.sfm.max_features)
+        if warning:
+            log(f"tune: warning: {warning}")
         doc = {
             "tiepoint": __version__, "images": str(images), "version": TUNE_VERSION,
             "choice": {k: best[k] for k in ("name", "pipeline", "peak_threshold")},
             "ranking": ranked,
             "sample": {**sample.todict(), "of": len(names), "image_size": px},
             "rounds": rounds, "seed": opts.sfm.seed, "options": opts.todict(),
+            "warnings": [warning] if warning else [],
             "predicts": "registered images and sparse 3D points of a full run with the same options; "
                         "not dense points or georeferencing accuracy",
             "seconds": time.perf_counter() - t0,
