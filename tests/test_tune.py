@@ -125,6 +125,13 @@ def test_the_report_shows_a_tunes_warnings():
     assert "Warning: the sample's features are near the extraction's limit." in text
     assert "Warning" not in "\n".join(tune_markdown({**tuned, "warnings": []}))
     assert "Warning" not in "\n".join(tune_markdown({k: v for k, v in tuned.items() if k != "warnings"}))
+    assert "Warning" not in "\n".join(tune_markdown({**tuned, "warnings": "abc"}))  # a hand-edited file: not a list
+
+    from tiepoint.report.html import _tune_section
+
+    page = _tune_section({**tuned, "warnings": ["near <script>alert(1)</script> the limit", 7]}, None)
+    assert "<p class='warning'>Warning: near &lt;script&gt;alert(1)&lt;/script&gt; the limit.</p>" in page
+    assert "<script>" not in page and page.count("Warning") == 1  # escaped; what is not text is left out
 
 
 def test_candidates_and_the_refine_round():

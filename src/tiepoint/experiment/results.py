@@ -357,6 +357,13 @@ def tune_sample(tuned: dict[str, Any]) -> str:
             f"{tuned['seconds']:.0f} s. Ranked: {TUNE_RANKED_BY}.")
 
 
+def tune_warnings(tuned: dict[str, Any]) -> list[str]:
+    """The tune's warnings (:func:`tiepoint.experiment.tune.near_limit`):
+    only text, whatever a hand-edited file holds."""
+    ws = tuned.get("warnings")
+    return [w for w in ws if isinstance(w, str)] if isinstance(ws, list) else []
+
+
 def tune_full_ranks(check: dict[str, Any] | None) -> dict[str, int]:
     """Each fully run candidate's rank among the full runs."""
     return {n: i + 1 for i, n in enumerate((check or {}).get("full_order", []))}
@@ -389,7 +396,7 @@ def tune_markdown(tuned: dict[str, Any], check: dict[str, Any] | None = None) ->
     """The tune's ranking on its sample, and how the full runs bore it out."""
     lines = ["## Tune: the automatic choice", "", tune_sample(tuned) + " The score predicts registered images and "
              "sparse 3D points of the full run, not dense points.", ""] + tune_table(tuned, check)
-    for w in tuned.get("warnings", []):
+    for w in tune_warnings(tuned):
         lines += ["", f"Warning: {w}."]
     if check:
         lines += ["", tune_verdict(check), ""]

@@ -29,7 +29,8 @@ import pycolmap
 
 from ..experiment.results import (ACCURACY_ROWS, DENSE_ROWS, DSM_ROW, EDGE_NOTE, POSE_ROWS, QUALITY_ROWS, ROWS, RUN_ROWS,
                                   TUNE_COLUMNS, WINNER_ROWS, Row, accuracy_unit, control_holds, finite, marked, number,
-                                  spread_of, summarise, tune_full_ranks, tune_sample, tune_verdict, winner_text)
+                                  spread_of, summarise, tune_full_ranks, tune_sample, tune_verdict, tune_warnings,
+                                  winner_text)
 from ..io.colmap_arrays import load_points
 from ..io.images import IMAGE_SUFFIXES, ImageError, read_image, write_atomic
 from ..methods.colour import grey8
@@ -443,6 +444,7 @@ def _tune_section(tuned: dict[str, Any], check: dict[str, Any] | None) -> str:
         out.append(f"<tr><td class='n'>{i}</td><th>{_esc(r['name'])}</th>{cells}"
                    f"<td class='n'>{full.get(r['name'], '')}</td></tr>")
     out.append("</table>")
+    out += [f"<p class='warning'>Warning: {_esc(w)}.</p>" for w in tune_warnings(tuned)]
     if check:
         out.append(f"<p>{_esc(tune_verdict(check))}</p>")
     return "\n".join(out)
