@@ -314,7 +314,7 @@ def near_limit(ranked: list[dict[str, Any]], max_features: int) -> str | None:
         return None
     return (f"the sample's features are near the extraction's limit ({most:,.0f} keypoints per image, "
             f"--max-features {max_features:,}), so they separate the candidates little: a check in full "
-            f"(compare --auto) tells more than this ranking")
+            "(compare --auto) tells more than this ranking")
 
 
 def answered(ranked: list[dict[str, Any]], sample: Sample) -> None:
