@@ -500,6 +500,7 @@ def _add_geo_options(p: argparse.ArgumentParser, gcp_option: bool = True) -> Non
 
 def cmd_georeference(args: argparse.Namespace) -> int:
     from .geo.gcp import GcpError, parse_gcp, split_targets
+    from .geo.products import written as geo_written
     from .sfm.reconstruct import read_model
 
     out = Path(args.out)
@@ -532,7 +533,7 @@ def cmd_georeference(args: argparse.Namespace) -> int:
     except FolderInUse as e:
         raise UsageError(printable(e)) from None
     try:
-        if (out / "model").exists() and "model" not in _geo_written(out):
+        if (out / "model").exists() and "model" not in geo_written(out):
             raise UsageError(f"--out {out}: its model/ was not written by tiepoint georeference; choose another "
                              "folder, or remove it")
         return _georeference(args, out, rec, gcp, control, checks)
@@ -540,44 +541,16 @@ def cmd_georeference(args: argparse.Namespace) -> int:
         lock.release()
 
 
-#: what ``georeference`` writes into its output folder besides ``model/``: the rasters (with ``--images``) and
-#: the record, written last, so that a folder with a record is complete
-GEO_RASTERS = ("dsm.tif", "orthophoto.tif")
-GEO_RECORDS = ("accuracy.json", "georeference.json")
-#: the names of what the last run wrote into its folder, so that a rerun removes only those
-GEO_MARKER = ".tiepoint-georeference.json"
-
-
-def _geo_written(out: Path) -> set[str]:
-    """What an earlier ``georeference`` wrote into ``out``: the names its
-    marker lists; for a folder written before there was a marker, its
-    products where ``model/`` stands beside one of its records."""
-    known = {"model", *GEO_RASTERS, *GEO_RECORDS}
-    try:
-        names = json.loads((out / GEO_MARKER).read_text())
-        return {n for n in names if n in known} if isinstance(names, list) else set()
-    except FileNotFoundError:
-        if (out / "model").is_dir() and any((out / r).is_file() for r in GEO_RECORDS):
-            return {n for n in known if (out / n).exists()}
-        return set()
-    except (OSError, ValueError):
-        return set()
-
-
 def _georeference(args: argparse.Namespace, out: Path, rec, gcp, control: list[str], checks: list[str]) -> int:
-    import shutil
-
     from .geo import gps
     from .geo.georeference import GeoError, georeference
-    from .geo.raster import dsm_and_ortho
-    from .io.images import remove_stale_parts, replace_folder, write_atomic
-    from .sfm.workspace import write_json
+    from .geo.products import write_products
 
     try:
         if gcp is not None:
             acc, geo = georeference(rec, gcp, control, checks, max_error=args.geo_max_error, seed=args.seed,
                                     mode=args.gcp_mode, std_xy=args.gcp_std_xy, std_z=args.gcp_std_z)
-            crs_wkt, record = gcp.crs_wkt, out / "accuracy.json"
+            crs_wkt, record_name = gcp.crs_wkt, "accuracy.json"
         else:
             images = Path(args.images)
             names = sorted(rec.image(i).name for i in rec.reg_image_ids())
@@ -585,40 +558,11 @@ def _georeference(args: argparse.Namespace, out: Path, rec, gcp, control: list[s
             for w in warnings:
                 print(f"tiepoint: warning: {w}", file=sys.stderr)
             acc, geo, crs_wkt = gps.georeference(rec, fixes, args.crs, args.geo_max_error, args.seed)
-            record = out / "georeference.json"
+            record_name = "georeference.json"
     except GeoError as e:
         print(f"tiepoint: {e}", file=sys.stderr)
         return 1
-    # the new model is written beside the old one and put in its place whole; the old records go first, and the
-    # new one is written last, so an interrupted run leaves no folder that claims a result it does not hold.
-    # Only what an earlier run of this command wrote (its marker says what) is ever removed.
-    marker, ours = out / GEO_MARKER, _geo_written(out)
-    for left in [*out.glob(".tiepoint-model-*"), *out.glob(".tiepoint-old-*")]:  # a killed run's (this run
-        shutil.rmtree(left, ignore_errors=True)  # holds the folder's lock)
-    remove_stale_parts(out)  # and its half-written record
-    part = out / ".tiepoint-model-part"
-    part.mkdir()
-    written = ["model", record.name] + (list(GEO_RASTERS) if args.images else [])
-    try:
-        geo.write(part)
-        for name in GEO_RECORDS:
-            if name in ours:
-                (out / name).unlink(missing_ok=True)
-        write_atomic(marker, json.dumps(sorted(ours | set(written))).encode())
-        replace_folder(part, out / "model")
-    finally:
-        shutil.rmtree(part, ignore_errors=True)
-    if args.images:
-        acc.update(dsm_and_ortho(geo, Path(args.images), out, crs_wkt))
-    else:  # an earlier run's DSM and orthophoto belong to its model, not to this one
-        for name in GEO_RASTERS:
-            if name in ours:
-                (out / name).unlink(missing_ok=True)
-    for name in GEO_RECORDS:
-        if name in ours and name != record.name:
-            (out / name).unlink(missing_ok=True)
-    write_atomic(marker, json.dumps(sorted(written)).encode())
-    write_json(record, acc)
+    record = write_products(out, geo, acc, record_name, Path(args.images) if args.images else None, crs_wkt)
     if acc.get("warning"):
         print(f"tiepoint: warning: {acc['warning']}", file=sys.stderr)
     if args.json:

@@ -446,6 +446,7 @@ def georeference(exp: "Experiment", spec: "VariantSpec", seed: int, mapped: Stag
     the ledger, so the next run tries again."""
     from ..geo import gps as G
     from ..geo.georeference import GeoError, georeference as fit
+    from ..geo.products import write_model
     from ..geo.raster import dsm_and_ortho
 
     o = exp.opts
@@ -489,8 +490,8 @@ def georeference(exp: "Experiment", spec: "VariantSpec", seed: int, mapped: Stag
             transform = g["transform"]
         g["gps_warnings"] = gps_warnings
         if products:
-            (v.geo / "model").mkdir(parents=True, exist_ok=True)
-            geo.write(v.geo / "model")
+            v.geo.mkdir(parents=True, exist_ok=True)
+            write_model(geo, v.geo / "model")
             try:
                 xyz = None
                 if cloud:

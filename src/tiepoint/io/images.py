@@ -25,6 +25,7 @@ import hashlib
 import io
 import os
 import re
+import shutil
 import stat
 import struct
 import tempfile
@@ -664,8 +665,6 @@ def replace_folder(part: str | os.PathLike, final: str | os.PathLike) -> None:
     one is moved aside first (into ``.tiepoint-old-*`` beside it) and
     removed last, so an interruption leaves the old one or the new one in
     place, or, between the two renames, the old one aside."""
-    import shutil
-
     final = Path(final)
     aside = None
     if final.exists() or final.is_symlink():
