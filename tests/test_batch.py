@@ -330,9 +330,11 @@ def test_disk_full_while_the_manifest_is_written_is_one_line(tmp_path, monkeypat
     (line,) = [x for x in err if x.startswith("tiepoint: ")]
     assert "manifest.json: No space left on device" in line and "Traceback" not in "".join(err)
     assert len(list(out.glob("IMG_*.jpg"))) == 3 and not list(out.rglob("*.part"))  # the outputs are whole
+    assert "--overwrite" in line  # what the next run needs: nothing proves the outputs are Tiepoint's
     monkeypatch.setattr(batch, "write_atomic", real)
     os.unlink(out / ".tiepoint" / "journal.jsonl")
-    assert main(["enhance", str(d), str(out), "--method", "clahe", "--jobs", "1"]) == 0  # and a rerun mends it
+    assert main(["enhance", str(d), str(out), "--method", "clahe", "--jobs", "1"]) == 2  # refused, one line
+    assert main(["enhance", str(d), str(out), "--method", "clahe", "--jobs", "1", "--overwrite"]) == 0  # mended
 
 
 DROP_DAC = """

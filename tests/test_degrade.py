@@ -46,7 +46,7 @@ def test_vignette():
 def test_registry_checks_values_up_front_as_the_functions_do(natural):
     from tiepoint.degrade import DEGRADATIONS, resolve_degradation
 
-    assert set(DEGRADATIONS) == {"contrast", "lowlight", "vignette"}
+    assert set(DEGRADATIONS) == {"contrast", "lowlight", "vignette", "night"}
     for kind, bad in [("contrast", {"alpha": "0"}), ("contrast", {"alpha": "1.5"}), ("lowlight", {"gamma": "-1"}),
                       ("lowlight", {"beta": "0"}), ("vignette", {"strength": "1"})]:
         with pytest.raises(ValueError, match=f"^{kind}: parameter '{next(iter(bad))}' must be"):

@@ -18,6 +18,12 @@
   the run, ``kill -9`` included, so no run deletes or races another's files.
 * Every output path is resolved before anything is written: one that a
   symbolic link leads into the input tree or onto an input is refused.
+* A file already at an output's name is replaced only where the manifest
+  proves Tiepoint wrote it (its content is one Tiepoint recorded there);
+  any other file in the way (someone's photo, a text file, a link) refuses
+  the batch before any work, in one line naming it, unless ``overwrite``.
+  Each output is written whole under a temporary name, recorded in the
+  journal, then renamed, so a kill at any moment leaves nothing unproven.
 * Local processes (``jobs``) or a Dask distributed cluster (``scheduler``)
   run the same function per file, so the outputs are identical either way.
 """
@@ -39,7 +45,7 @@ import numpy as np
 from . import __version__
 from .io.images import (DEFAULT_MAX_PIXELS, FORMAT_SUFFIXES, NOT_A_FILE, ImageError, encode_like, file_identity,
                         list_images, metadata_blocks, open_regular, output_name, read_image, remove_stale_parts,
-                        scan_images, sha256_file, tiff_ifd0, write_atomic)
+                        scan_images, sha256_file, tiff_ifd0, write_atomic, write_part)
 from .runtime import FolderInUse, FolderLock, die_with_starter
 from .text import printable
 
@@ -199,6 +205,7 @@ class Outcome:
     input_sha256: str = ""
     output_sha256: str = ""
     seconds: float = 0.0
+    part: str = ""  # the output, written whole under a temporary name for the run to record and rename
 
 
 def colmap_camera(path: str | Path) -> dict[str, Any]:
@@ -235,7 +242,9 @@ def _raw_camera(image, seen: dict[str, Any]) -> dict[str, Any]:
 
 def process_file(task: Task, pipeline: str, quality: int, max_pixels: int) -> Outcome:
     """Enhance one file: read, run the pipeline, encode like the original,
-    check, write atomically.  Runs in a worker (process or Dask)."""
+    check, and write it whole beside its output under a temporary name
+    (``part``), which the run records and renames (:func:`_commit`).  Runs
+    in a worker (process or Dask)."""
     import cv2
 
     from .methods import resolve, run
@@ -243,23 +252,34 @@ def process_file(task: Task, pipeline: str, quality: int, max_pixels: int) -> Ou
     cv2.setNumThreads(1)
     t = time.perf_counter()
     src = Path(task.src)
+    part = None
     try:
         image = read_image(src, max_pixels=max_pixels)
         data = _encode_checked(image, run(image.pixels, resolve(pipeline)), quality)
-        write_atomic(task.dst, data)
+        part = write_part(task.dst, data)
         if task.verify_colmap:
-            b = colmap_camera(task.dst)
+            b = colmap_camera(part)
             a = _raw_camera(image, b) if image.format == "RAW" else colmap_camera(src)
             if a != b:
-                os.unlink(task.dst)
                 raise ValueError(f"COLMAP infers {b} from the output but {a} from the original")
         return Outcome(task.rel, "done", input_sha256=hashlib.sha256(image.raw).hexdigest(),
-                       output_sha256=hashlib.sha256(data).hexdigest(), seconds=time.perf_counter() - t)
+                       output_sha256=hashlib.sha256(data).hexdigest(), seconds=time.perf_counter() - t,
+                       part=str(part))
     except (ImageError, ValueError, OSError) as e:
+        _drop(part)
         return Outcome(task.rel, "failed", _reason(src, e), seconds=time.perf_counter() - t)
     except Exception as e:  # a bug or a library error: still one line, and the batch goes on
+        _drop(part)
         return Outcome(task.rel, "failed", _reason(src, RuntimeError(f"{type(e).__name__}: {e}")),
                        seconds=time.perf_counter() - t)
+
+
+def _drop(part: Path | str | None) -> None:
+    if part:
+        try:
+            os.unlink(part)
+        except OSError:
+            pass
 
 
 # --------------------------------------------------------------- manifest
@@ -292,6 +312,9 @@ class Manifest:
         self.dir = Path(root) / STATE_DIR
         self.entries: dict[str, dict[str, str]] = {}
         self.stats: dict[str, list] = {}
+        #: per output, the content (SHA-256) of every file Tiepoint wrote there and may find there still: the
+        #: proof that a file in the way is its own (:meth:`owns`), kept when an entry is forgotten
+        self.written: dict[str, set[str]] = {}
         self._changed = False
         self._stats_changed = False
         self._load()
@@ -303,9 +326,19 @@ class Manifest:
 
     def _load(self) -> None:
         try:
-            self.entries = json.loads(_state_text(self.path))["files"]
-        except (OSError, ValueError, KeyError, TypeError):
-            self.entries = {}
+            doc = json.loads(_state_text(self.path))
+            self.entries = doc["files"]
+            written = doc.get("written") or {}
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            self.entries, written = {}, {}
+        try:
+            self.written = {rel: {x for x in shas if isinstance(x, str)} for rel, shas in written.items()
+                            if isinstance(shas, list)}
+        except (AttributeError, TypeError):
+            self.written = {}
+        for rel, entry in self.entries.items():  # a manifest of an earlier version: its entries are the proof
+            if isinstance(entry, dict) and isinstance(entry.get("output_sha256"), str):
+                self.written.setdefault(rel, set()).add(entry["output_sha256"])
         try:
             self.stats = json.loads(_state_text(self.dir / "stat-cache.json"))
         except (OSError, ValueError):
@@ -317,10 +350,15 @@ class Manifest:
         for line in lines:
             try:
                 rec = json.loads(line)
-            except ValueError:
-                continue  # a line cut by a kill
-            self.entries[rec["rel"]] = rec["entry"]
-            self.stats[rec["rel"]] = rec["stat"]
+                rel = rec["rel"]
+                if "pending" in rec:  # about to be renamed into place: it may be there
+                    self.written.setdefault(rel, set()).add(str(rec["pending"]))
+                else:
+                    self.entries[rel] = rec["entry"]
+                    self.stats[rel] = rec["stat"]
+                    self.written.setdefault(rel, set()).add(str(rec["entry"]["output_sha256"]))
+            except (ValueError, KeyError, TypeError):
+                continue  # a line cut by a kill, or not ours
             self._changed = True  # folded into the manifest on close
 
     def up_to_date(self, rel: str, src: Path, dst: Path, options: str) -> bool:
@@ -338,6 +376,29 @@ class Manifest:
             return True
         return False
 
+    def owns(self, rel: str, dst: Path) -> bool:
+        """Whether the file at ``dst`` (output ``rel``) is one Tiepoint wrote
+        there: a regular file, not a link, whose identity is the one
+        recorded or whose content is one recorded in :attr:`written`."""
+        known = self.written.get(rel)
+        if not known or os.path.islink(dst) or not dst.is_file():
+            return False
+        recorded = self.stats.get(rel)
+        if isinstance(recorded, list) and len(recorded) == 2 and recorded[1] == _stat(dst):
+            return True
+        try:
+            return sha256_file(dst) in known
+        except OSError:
+            return False
+
+    def pending(self, rel: str, output_sha256: str) -> None:
+        """Say in the journal, before an output is renamed into place, that
+        this content may be found there (the proof of :meth:`owns` for a
+        run killed between the rename and :meth:`record`)."""
+        self.written.setdefault(rel, set()).add(output_sha256)
+        self._changed = True
+        self._append({"rel": rel, "pending": output_sha256})
+
     def record(self, rel: str, src: Path, dst: Path, options: str, outcome: Outcome) -> None:
         """Remember a finished file, and append it to the journal (which a
         killed run resumes from; a journal that cannot be written, a full
@@ -347,14 +408,18 @@ class Manifest:
         now = [_stat(src), _stat(dst)]
         self.entries[rel] = entry
         self.stats[rel] = now
+        self.written[rel] = {outcome.output_sha256}
         self._changed = True
+        self._append({"rel": rel, "entry": entry, "stat": now})
+
+    def _append(self, rec: dict[str, Any]) -> None:
         if self._journal is False:
             return
         try:
             if self._journal is None:
                 self.dir.mkdir(parents=True, exist_ok=True)
                 self._journal = open(self.dir / "journal.jsonl", "a", encoding="utf-8")
-            self._journal.write(json.dumps({"rel": rel, "entry": entry, "stat": now}) + "\n")
+            self._journal.write(json.dumps(rec) + "\n")
             self._journal.flush()
         except OSError:
             self._close_journal()
@@ -386,7 +451,8 @@ class Manifest:
                 self._stats_changed = False
             return
         self.dir.mkdir(parents=True, exist_ok=True)
-        doc = {"tiepoint": __version__, "files": {k: self.entries[k] for k in sorted(self.entries)}}
+        doc = {"tiepoint": __version__, "files": {k: self.entries[k] for k in sorted(self.entries)},
+               "written": {k: sorted(self.written[k]) for k in sorted(self.written) if self.written[k]}}
         write_atomic(self.path, (json.dumps(doc, indent=1, sort_keys=True) + "\n").encode())
         write_atomic(self.dir / "stat-cache.json", json.dumps(self.stats, sort_keys=True).encode())
         self._changed = self._stats_changed = False
@@ -435,11 +501,33 @@ def _camera_key(path: Path) -> tuple:
         return (None, None, None)
 
 
+def preflight(src: str | Path, dst: str | Path, overwrite: bool = False) -> None:
+    """What :func:`run_batch` refuses before any work (an output inside the
+    input, over an original, through a link into the inputs, or in place
+    of a file Tiepoint did not write), checked before the work that comes
+    first (``tune --write``: before the tune); :class:`BatchError`."""
+    src, dst = Path(src), Path(dst)
+    try:
+        pairs = plan(src, dst)
+    except (ValueError, FileNotFoundError) as e:
+        raise BatchError(str(e)) from None
+    if overwrite:
+        return
+    root = dst if src.is_dir() else pairs[0][1].parent
+    manifest = Manifest(root)
+    refuse_foreign([d for _, d in pairs if os.path.lexists(d) and not manifest.owns(str(d.relative_to(root)), d)],
+                   manifest.path)
+
+
 def run_batch(src: str | Path, dst: str | Path, pipeline: str, quality: int = 95, jobs: int = 0,
               scheduler: str | None = None, verify: str = "first", max_pixels: int = DEFAULT_MAX_PIXELS,
-              progress: bool | None = None, log=None, only: list[str] | None = None) -> BatchSummary:
+              progress: bool | None = None, log=None, only: list[str] | None = None, overwrite: bool = False,
+              inside: Path | None = None) -> BatchSummary:
     """Enhance a file or folder into ``dst`` (see the module docstring);
-    of a folder, ``only`` these relative names where given.
+    of a folder, ``only`` these relative names where given.  ``overwrite``
+    replaces files in the way that Tiepoint did not write; ``inside`` is the
+    folder of the run this batch is part of (an experiment's workspace,
+    whose lock that run holds: :class:`~tiepoint.runtime.FolderLock`).
 
     ``pipeline`` is a canonical pipeline string; ``jobs`` local processes
     (0: one per core, 1: this process); ``scheduler`` a Dask scheduler
@@ -463,13 +551,13 @@ def run_batch(src: str | Path, dst: str | Path, pipeline: str, quality: int = 95
         raise BatchError(str(e)) from None
     root = dst if src.is_dir() else pairs[0][1].parent
     summary = BatchSummary(total=len(pairs), pipeline=pipeline, not_read=len(not_read), not_read_files=not_read)
-    lock = _lock(root)
+    lock = _lock(root, inside)
     for line in not_read:
         print(f"skipped: {line}", file=log)
     try:
         if lock is not None:
             remove_stale_parts(root)
-        _run(root, pairs, pipeline, quality, jobs, scheduler, verify, max_pixels, progress, log, summary)
+        _run(root, pairs, pipeline, quality, jobs, scheduler, verify, max_pixels, progress, log, summary, overwrite)
     finally:
         if lock is not None:
             lock.release()
@@ -477,23 +565,43 @@ def run_batch(src: str | Path, dst: str | Path, pipeline: str, quality: int = 95
     return summary
 
 
-def _lock(root: Path) -> FolderLock | None:
+def _lock(root: Path, inside: Path | None = None) -> FolderLock | None:
     """The output folder's lock, or None where the lock file cannot be made
     (a folder this process cannot write, where no output can be written
     either)."""
     try:
-        return FolderLock(root, f"{STATE_DIR}/lock").acquire()
+        return FolderLock(root, f"{STATE_DIR}/lock", inside=inside).acquire()
     except FolderInUse as e:
         raise BatchError(printable(e)) from None
     except OSError:
         return None
 
 
+def _in_the_way(manifest: "Manifest", root: Path, pairs, options: str) -> list[Path]:
+    """The outputs whose name holds a file (or a link, a folder) Tiepoint
+    did not write (:meth:`Manifest.owns`), checked before any work."""
+    return [d for s, d in pairs if os.path.lexists(d) and not manifest.up_to_date(str(d.relative_to(root)), s, d,
+                                                                                  options)
+            and not manifest.owns(str(d.relative_to(root)), d)]
+
+
+def refuse_foreign(found: list[Path], where: Path, option: str = "--overwrite") -> None:
+    """One line naming the first file Tiepoint did not write that an output
+    would replace, and how many more."""
+    if found:
+        more = f" (and {len(found) - 1} more)" if len(found) > 1 else ""
+        raise BatchError(f"{printable(found[0])}: a file Tiepoint did not write (it is not in "
+                         f"{printable(where)}){more}; refusing to replace it: move it away, choose another "
+                         f"output folder, or pass {option}")
+
+
 def _run(root: Path, pairs, pipeline, quality, jobs, scheduler, verify, max_pixels, progress, log,
-         summary: BatchSummary) -> None:
+         summary: BatchSummary, overwrite: bool = False) -> None:
     t0 = time.perf_counter()
     options = json.dumps({"pipeline": pipeline, "quality": quality, "tiepoint": __version__}, sort_keys=True)
     manifest = Manifest(root)
+    if not overwrite:
+        refuse_foreign(_in_the_way(manifest, root, pairs, options), manifest.path)
     tasks: list[Task] = []
     seen_cameras: set = set()
     sources: dict[str, Path] = {}
@@ -514,8 +622,9 @@ def _run(root: Path, pairs, pipeline, quality, jobs, scheduler, verify, max_pixe
     try:
         for outcome in _execute(tasks, pipeline, quality, max_pixels, jobs, scheduler, summary):
             if outcome.status == "done":
+                outcome = _commit(manifest, outcome, sources[outcome.rel], root / outcome.rel, options)
+            if outcome.status == "done":
                 summary.done += 1
-                manifest.record(outcome.rel, sources[outcome.rel], root / outcome.rel, options, outcome)
             else:
                 summary.failed += 1
                 summary.errors.append(outcome.message)
@@ -534,13 +643,28 @@ def _run(root: Path, pairs, pipeline, quality, jobs, scheduler, verify, max_pixe
         raise BatchError(unsaved)
 
 
+def _commit(manifest: Manifest, outcome: Outcome, src: Path, dst: Path, options: str) -> Outcome:
+    """Put a finished output in place: said in the journal first
+    (:meth:`Manifest.pending`), renamed, then recorded; a rename that fails
+    (the name became a folder, the disk went away) fails the file."""
+    manifest.pending(outcome.rel, outcome.output_sha256)
+    try:
+        os.replace(outcome.part, dst)
+    except OSError as e:
+        _drop(outcome.part)
+        return Outcome(outcome.rel, "failed", _reason(dst, e), seconds=outcome.seconds)
+    manifest.record(outcome.rel, src, dst, options, outcome)
+    return outcome
+
+
 def _close(manifest: Manifest) -> str | None:
     """Write the manifest; the reason in one line if it cannot be written."""
     try:
         manifest.close()
     except OSError as e:
         return (f"{printable(e.filename or manifest.path)}: {e.strerror or e}: the outputs written are whole, but "
-                "the record of them could not be saved, so the next run makes them again")
+                "the record of them could not be saved, so nothing proves they are Tiepoint's: make room and run "
+                "again with --overwrite")
     return None
 
 

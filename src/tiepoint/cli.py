@@ -76,6 +76,9 @@ def _number(kind: type, valid: Range) -> Callable[[str], Any]:
     return parse
 
 
+#: the help of --overwrite, for every command that writes images into a folder the user names
+OVERWRITE_HELP = ("replace files in the output folder that Tiepoint did not write (without it such a file is "
+                  "never replaced: the run is refused, naming it)")
 QUALITY = _number(int, Range(1, 100))
 JOBS = _number(int, Range(0))
 COUNT = _number(int, Range(1))
@@ -199,7 +202,7 @@ def cmd_enhance(args: argparse.Namespace) -> int:
     try:
         summary = run_batch(args.input, args.output, pipeline, quality=args.quality, jobs=args.jobs,
                             scheduler=args.scheduler, verify=args.verify, max_pixels=args.max_pixels,
-                            progress=args.progress)
+                            progress=args.progress, overwrite=args.overwrite)
     except BatchError as e:
         print(f"tiepoint: {e}", file=sys.stderr)
         return 2
@@ -615,7 +618,13 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
     _quiet_colmap(args.verbose)
     if args.write:
+        from .batch import BatchError, preflight
+
         _output_folder(Path(args.write), "--write")
+        try:  # refused now, not after the tune
+            preflight(args.images, args.write, args.overwrite)
+        except BatchError as e:
+            raise UsageError(str(e)) from None
     try:
         doc = tune(args.images, args.workspace, _tune_options(args, _sfm_options(args)))
     except (ExperimentError, ValueError) as e:
@@ -637,7 +646,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
             try:
                 s = run_batch(args.images, args.write, c["pipeline"], quality=args.quality, jobs=args.jobs,
-                              verify="first")
+                              verify="first", overwrite=args.overwrite)
             except BatchError as e:
                 print(f"tiepoint: {e}", file=sys.stderr)
                 return 2
@@ -849,6 +858,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "byte for byte on every output")
     e.add_argument("--max-pixels", type=COUNT, default=200_000_000, help="refuse larger images")
     e.add_argument("--json", action="store_true", help="print a machine-readable summary")
+    e.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
     e.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                    help="progress bar (default: only on a terminal)")
     e.set_defaults(func=cmd_enhance)
@@ -961,6 +971,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "which compare --auto runs in full anyway)")
     tn.add_argument("--write", metavar="DIR",
                     help="write the chosen enhancement of every image to DIR (metadata kept and checked)")
+    tn.add_argument("--overwrite", action="store_true", help="with --write: " + OVERWRITE_HELP)
     tn.add_argument("--json", action="store_true", help="print tune.json")
     _add_sfm_options(tn)
     tn.set_defaults(func=cmd_tune)

@@ -1,6 +1,8 @@
 """Degradations that make test inputs, as the first paper does
 (docs/methods.md, section 8): contrast reduction, low-light synthesis with
-Poisson-Gaussian noise, and lamp or lens fall-off (vignetting).
+Poisson-Gaussian noise, lamp or lens fall-off (vignetting), and a night
+exposure from a camera model (linear light, photons, read noise, the
+sRGB tone curve).
 
 Pure array functions: same shape and dtype out; alpha passes through.
 Random choices come from ``numpy.random.default_rng(seed)``.  A registry
@@ -74,12 +76,75 @@ def vignette(image: np.ndarray, strength: float = 0.6, power: float = 2.0,
         raise ValueError("vignette strength must be in [0, 1)")
 
     def f(x):
-        h, w = x.shape[:2]
-        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-        cx, cy = centre[0] * (w - 1), centre[1] * (h - 1)
-        r = np.hypot((xx - cx) / max(cx, 1.0), (yy - cy) / max(cy, 1.0)) / np.sqrt(2.0)
-        gain = 1.0 - np.float32(strength) * np.power(r, np.float32(power))
+        gain = falloff(x.shape, strength, power, centre)
         return x * (gain[..., None] if x.ndim == 3 else gain)
+
+    return _apply(image, f)
+
+
+def srgb_to_linear(x: np.ndarray) -> np.ndarray:
+    """The sRGB transfer function undone (IEC 61966-2-1): encoded values in
+    [0, 1] to linear light."""
+    x = np.asarray(x, np.float32)
+    return np.where(x <= np.float32(0.04045), x / np.float32(12.92),
+                    np.power((x + np.float32(0.055)) / np.float32(1.055), np.float32(2.4))).astype(np.float32)
+
+
+def linear_to_srgb(y: np.ndarray) -> np.ndarray:
+    """The sRGB transfer function (IEC 61966-2-1), the camera's tone curve
+    of :func:`night`: linear light in [0, 1] to encoded values."""
+    y = np.clip(np.asarray(y, np.float32), 0.0, 1.0)
+    return np.where(y <= np.float32(0.0031308), y * np.float32(12.92),
+                    np.float32(1.055) * np.power(y, np.float32(1 / 2.4)) - np.float32(0.055)).astype(np.float32)
+
+
+def falloff(shape: tuple[int, ...], strength: float, power: float = 2.0,
+            centre: tuple[float, float] = (0.5, 0.5)) -> np.ndarray:
+    """The gain ``1 - strength r^power`` of :func:`vignette` over an image
+    of ``shape``: ``r`` the distance from ``centre`` over the half-diagonal."""
+    h, w = shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    cx, cy = centre[0] * (w - 1), centre[1] * (h - 1)
+    r = np.hypot((xx - cx) / max(cx, 1.0), (yy - cy) / max(cy, 1.0)) / np.sqrt(2.0)
+    return (1.0 - np.float32(strength) * np.power(r, np.float32(power))).astype(np.float32)
+
+
+def night(image: np.ndarray, gain: float = 0.015, photons: float = 200.0, read_noise: float = 2.0,
+          vignetting: float = 0.5, iso: float = 1.0, seed: int = 0) -> np.ndarray:
+    """A night exposure of a well-lit photograph, from a camera model.
+
+    The pixels ``x`` go back to linear light ``L`` (the sRGB curve undone,
+    :func:`srgb_to_linear`); the lens's fall-off ``V = 1 - vignetting r^2``
+    (:func:`falloff`) dims the corners.  At night a pixel that was white by
+    day collects ``photons`` photons on average, so the sensor counts
+    ``e ~ Poisson(photons V L)`` electrons, and reads them with Gaussian read
+    noise of ``read_noise`` electrons.  The signal in linear light is
+    ``iso gain (e + N(0, read_noise^2)) / photons``: the day's light times
+    ``gain`` (the night's light against the day's), with shot and read
+    noise, brightened by ``iso`` (the camera's gain after the sensor, which
+    brightens the noise with it).  Clipped to [0, 1], it goes through the
+    sRGB curve (:func:`linear_to_srgb`), the tone curve of the camera that
+    wrote the JPEG, and is quantised once when written.
+
+    Typical: ``gain`` 0.01 to 0.05 (a mean grey of about 12 of 255 at
+    0.015 on a daylight survey), ``photons`` 40 (very noisy) to 1,000
+    (dusk), ``read_noise`` 1 to 5 electrons, ``iso`` 1.  Each channel is
+    counted apart (no Bayer mosaic, no demosaicing).  Seeded.
+    """
+    if not (gain > 0 and photons > 0 and iso > 0):
+        raise ValueError("night needs positive gain, photons and iso")
+    if not 0.0 <= vignetting < 1.0:
+        raise ValueError("night vignetting must be in [0, 1)")
+    rng = np.random.default_rng(seed)
+
+    def f(x):
+        lin = srgb_to_linear(x)
+        v = falloff(lin.shape, vignetting)
+        mean = np.float64(photons) * lin.astype(np.float64) * (v[..., None] if lin.ndim == 3 else v)
+        e = rng.poisson(mean).astype(np.float64)
+        if read_noise > 0:
+            e += rng.normal(0.0, read_noise, size=e.shape)
+        return linear_to_srgb((np.float64(iso * gain) * e / np.float64(photons)).astype(np.float32))
 
     return _apply(image, f)
 
@@ -137,6 +202,15 @@ DEGRADATIONS: dict[str, Degradation] = {d.name: d for d in (
         "strength": "darkening at the corners (0: none)", "power": "exponent of the radial fall-off"},
         valid={"strength": Range(0, 1, high_open=True), "power": POSITIVE}, skip=("centre",)),
         "radial fall-off x' = x (1 - strength r^power)"),
+    Degradation("night", night, signature_params(night, {
+        "gain": "the night's light against the day's, in linear light",
+        "photons": "photons a pixel white by day collects at night (lower is noisier)",
+        "read_noise": "read noise, electrons (0: none)",
+        "vignetting": "lens fall-off at the corners, 1 - v r^2 (0: none)",
+        "iso": "the camera's gain after the sensor (1: the exposure as it fell)"},
+        valid={"gain": Range(0, 1, low_open=True), "photons": POSITIVE, "read_noise": Range(0),
+               "vignetting": Range(0, 1, high_open=True), "iso": POSITIVE}, skip=("seed",)),
+        "night exposure: linear light x gain, fall-off, Poisson photons, read noise, sRGB curve", seeded=True),
 )}
 
 

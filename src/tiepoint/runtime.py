@@ -4,7 +4,10 @@ folder, and worker processes that end with the run that started them.
 * :class:`FolderLock` takes an exclusive ``flock`` on a file in the folder.
   The kernel drops it when the holder exits, ``kill -9`` included, so a lock
   is never stale; a second run is refused with one line that names the
-  holder (process id, command, start time).
+  holder (process id, command, start time).  A run's lock also sees the
+  runs of the folders around it: one into ``out/sub`` while another writes
+  into ``out`` (or the other way round) is refused too, since the outer
+  run's files may land in the inner folder.
 * :func:`die_with_parent` makes a worker process receive SIGKILL when the
   process that started it dies (Linux ``PR_SET_PDEATHSIG``), so a killed run
   leaves no workers behind writing into a folder a new run owns.
@@ -16,6 +19,7 @@ import ctypes
 import json
 import os
 import signal
+import stat
 import sys
 import threading
 import time
@@ -32,6 +36,10 @@ class FolderInUse(Exception):
 
 
 _HELD: dict[str, list] = {}  # a run's lock files this process holds: [times taken, descriptor]
+#: the lock files of runs (relative to their folder): an experiment workspace's, a batch's, a georeference output's
+RUN_LOCKS = (".lock", ".tiepoint/lock", ".tiepoint.lock")
+#: the most folder entries looked through for the locks of runs inside a run's folder
+NESTED_SCAN_LIMIT = 200_000
 _SECTIONS: dict[str, threading.Lock] = {}  # one thread at a time in a short section, per lock file
 _GUARD = threading.Lock()
 
@@ -41,14 +49,20 @@ class FolderLock:
     ``folder / lock_file`` for this process, or :class:`FolderInUse`.
 
     A run's lock is re-entrant within the process (``compare --auto`` runs
-    ``tune`` inside its own run).  With ``wait`` it is a short critical
+    ``tune`` inside its own run), and refused while a run holds a lock of
+    :data:`RUN_LOCKS` in a folder above this one or below it
+    (:meth:`_family`); ``inside`` names the folder of the run this one is
+    part of (a worker's batch inside an experiment), whose lock and those
+    above it are its own run's.  With ``wait`` it is a short critical
     section instead (a ledger update): it blocks until the holder lets go,
     and is exclusive between threads too."""
 
-    def __init__(self, folder: str | os.PathLike, name: str = ".tiepoint.lock", wait: bool = False):
+    def __init__(self, folder: str | os.PathLike, name: str = ".tiepoint.lock", wait: bool = False,
+                 inside: str | os.PathLike | None = None):
         self.folder = Path(folder)
         self.path = self.folder / name
         self.wait = wait
+        self.inside = Path(inside) if inside is not None else None
         self._key: str | None = None
         self._fd: int | None = None
 
@@ -82,25 +96,57 @@ class FolderLock:
                 self._key = key
                 return self
             key, fd = self._open()
-            if fcntl is not None:
-                try:
-                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                except OSError:
-                    os.close(fd)
-                    h = self.holder()
-                    who = f"process {h.get('pid', '?')}"
-                    if h.get("command"):
-                        who += f" ({h['command']})"
-                    if h.get("started"):
-                        who += f", started {h['started']}"
-                    raise FolderInUse(f"{self.folder}: in use by {who}; wait for it to finish or stop it") from None
+            if fcntl is not None and not _take(fd):
+                os.close(fd)
+                raise FolderInUse(f"{self.folder}: in use by {_holder(self.path)}; wait for it to finish or stop "
+                                  "it") from None
             info = {"pid": os.getpid(), "command": " ".join(["tiepoint"] + sys.argv[1:])[:300],
                     "started": time.strftime("%Y-%m-%d %H:%M:%S")}
             os.ftruncate(fd, 0)
             os.pwrite(fd, (json.dumps(info) + "\n").encode(), 0)
             _HELD[key] = [1, fd]
             self._key = key
+        try:
+            self._family()
+        except FolderInUse:
+            self.release()
+            raise
         return self
+
+    def _family(self) -> None:
+        """Refuse where a run holds a lock of :data:`RUN_LOCKS` in a folder
+        above this one (below ``inside``, whose run this is) or in this one
+        or below it (:data:`NESTED_SCAN_LIMIT` entries at most): their files
+        would mix with this run's.  Each lock is taken shared for a moment,
+        which only a running holder's exclusive lock refuses (a run that
+        starts in that moment retries, :func:`_take`)."""
+        if fcntl is None:
+            return
+        me = self.folder.resolve()
+        stop = self.inside.resolve() if self.inside is not None else None
+        for up in me.parents:
+            if stop is not None and (up == stop or up in stop.parents):
+                break
+            for name in RUN_LOCKS:
+                who = _busy(up / name)
+                if who:
+                    raise FolderInUse(f"{self.folder}: inside {up}, which is in use by {who}; wait for it to "
+                                      "finish or stop it")
+        if stop is not None and (me == stop or me in stop.parents):
+            return
+        seen = 0
+        for root, dirs, files in os.walk(me):
+            seen += len(dirs) + len(files)
+            for name in RUN_LOCKS:
+                p = Path(root) / name
+                if p.resolve() == self.path.resolve() or not os.path.lexists(p):
+                    continue
+                who = _busy(p)
+                if who:
+                    raise FolderInUse(f"{self.folder}: {p.parent} inside it is in use by {who}; wait for it to "
+                                      "finish or stop it")
+            if seen > NESTED_SCAN_LIMIT:
+                break
 
     def release(self) -> None:
         key, self._key = self._key, None
@@ -123,6 +169,56 @@ class FolderLock:
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+
+def _take(fd: int, tries: int = 20) -> bool:
+    """The exclusive lock on ``fd``, retried for a moment (another run's
+    :meth:`FolderLock._family` may hold it shared for a few microseconds)."""
+    for i in range(tries):
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return True
+        except OSError:
+            if i < tries - 1:
+                time.sleep(0.01)
+    return False
+
+
+def _holder(path: Path) -> str:
+    """Who holds a lock file, from what the holder wrote in it."""
+    try:
+        h = json.loads(path.read_text())
+        h = h if isinstance(h, dict) else {}
+    except (OSError, ValueError):
+        h = {}
+    who = f"process {h.get('pid', '?')}"
+    if h.get("command"):
+        who += f" ({h['command']})"
+    if h.get("started"):
+        who += f", started {h['started']}"
+    return who
+
+
+def _busy(path: Path) -> str | None:
+    """The holder of a run's lock file that a run holds now (not this
+    process), or None: free, gone, or not a regular file (never waited on)."""
+    try:
+        if str(path.resolve()) in _HELD:
+            return None
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY)
+    except OSError:
+        return None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            return None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except OSError:
+            return _holder(path)
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return None
+    finally:
+        os.close(fd)
 
 
 _PR_SET_PDEATHSIG = 1

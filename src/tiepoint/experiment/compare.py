@@ -83,7 +83,7 @@ class ExperimentOptions:
     crs: str | None = None  # GPS georeferencing: the frame (default: the images' UTM zone)
     sfm: R.SfmOptions = field(default_factory=R.SfmOptions)
     dense: DenseOptions | None = None  # a dense cloud and mesh of each variant's first model
-    # explicit variants instead of methods/pipelines/thresholds: [{"name", "pipeline", "peak_threshold"}]
+    # explicit variants instead of methods/pipelines/thresholds: [{"name", "pipeline", "peak_threshold", "detector"}]
     candidates: list[dict[str, Any]] | None = None
     names: list[str] | None = None  # reconstruct only these images of the folder (relative names)
     pairs: Path | None = None  # match exactly the image pairs of this file (COLMAP's match-list format)
@@ -129,6 +129,7 @@ class ExperimentOptions:
             for c in self.candidates:
                 if c.get("pipeline"):
                     resolve(c["pipeline"])
+                detector_options(c.get("detector"))
 
     def todict(self) -> dict[str, Any]:
         d = asdict(replace(self, scheduler=None))  # where it runs is not what it computes
@@ -145,6 +146,23 @@ class VariantSpec:
     source: Path
     pipeline: str = ""
     peak_threshold: float = R.COLMAP_PEAK_THRESHOLD
+    #: the detector's own options (:data:`SfmOptions.DETECTOR <tiepoint.sfm.reconstruct.SfmOptions>`) where the
+    #: variant sets them; empty: the run's
+    detector: dict[str, Any] = field(default_factory=dict)
+
+
+def detector_options(d: Any) -> dict[str, Any]:
+    """A candidate's ``detector`` checked: a JSON object of the options
+    :data:`~tiepoint.sfm.reconstruct.SfmOptions.DETECTOR` names, each valid."""
+    if d is None:
+        return {}
+    if not isinstance(d, dict) or not set(d) <= set(R.SfmOptions.DETECTOR):
+        raise ValueError(f"a candidate's detector must be an object of {', '.join(R.SfmOptions.DETECTOR)}, "
+                         f"not {d!r}")
+    R.SfmOptions(**d)  # each value checked as the options check it
+    if "max_image_size" in d and not (type(d["max_image_size"]) is int and d["max_image_size"] >= 1):
+        raise ValueError(f"a candidate's max_image_size must be a whole number of pixels, not {d['max_image_size']!r}")
+    return dict(sorted(d.items()))
 
 
 def plan_variants(images: Path, opts: ExperimentOptions) -> list[VariantSpec]:
@@ -154,8 +172,9 @@ def plan_variants(images: Path, opts: ExperimentOptions) -> list[VariantSpec]:
         for c in opts.candidates:
             t = float(c.get("peak_threshold", base))
             pipe = str(resolve(c["pipeline"])) if c.get("pipeline") else ""
-            kind = "enhanced" if pipe else ("original" if t == base and not out else "sweep")
-            out.append(VariantSpec(c["name"], kind, images, pipe, t))
+            det = detector_options(c.get("detector"))
+            kind = "enhanced" if pipe else ("original" if t == base and not det and not out else "sweep")
+            out.append(VariantSpec(c["name"], kind, images, pipe, t, det))
         if opts.reference_images:
             out.append(VariantSpec("reference", "reference", Path(opts.reference_images), peak_threshold=base))
         return out
@@ -184,7 +203,7 @@ def _refuse_raw(folder: Path, names: list[str]) -> None:
             f"and compare the TIFFs")
 
 
-def _refuse_overlap(images: Path, workspace: Path) -> None:
+def refuse_overlap(images: Path, workspace: Path) -> None:
     """The workspace may not lie inside the images folder (a second run
     would read its own enhanced images as inputs), nor the images inside
     the workspace."""
@@ -224,7 +243,7 @@ class Experiment:
         self.log = log
         if not self.images.is_dir():
             raise ExperimentError(f"{self.images}: not a folder of images")
-        _refuse_overlap(self.images, self.ws.root)
+        refuse_overlap(self.images, self.ws.root)
         self.names = [str(p.relative_to(self.images)) for p in list_images(self.images)]
         if opts.names is not None:
             unknown = sorted(set(opts.names) - set(self.names))
@@ -278,7 +297,7 @@ class Experiment:
         return [str(p.relative_to(spec.source)) for p in list_images(spec.source)]
 
     def sfm(self, spec: VariantSpec) -> R.SfmOptions:
-        return replace(self.opts.sfm, peak_threshold=spec.peak_threshold)
+        return replace(self.opts.sfm, peak_threshold=spec.peak_threshold, **spec.detector)
 
     @property
     def georeferenced(self) -> bool:
@@ -338,6 +357,7 @@ class Experiment:
         colmap_s = runs["extract"].seconds + runs["match"].seconds + sum(m.seconds for m in maps)
         out = {
             "name": spec.name, "kind": spec.kind, "pipeline": spec.pipeline, "peak_threshold": spec.peak_threshold,
+            "detector": spec.detector,
             "images": feats.images, "keypoints": feats.keypoints, "matches": feats.matches,
             "verified_pairs": feats.verified_pairs, "matcher": runs["match"].record.get("matcher"),
             "mapper": maps[0].record.get("mapper", "incremental"),
@@ -385,6 +405,7 @@ class Experiment:
         except FolderInUse as e:
             raise ExperimentError(str(e)) from None
         try:
+            self.ws.claim()
             return self._run(command, annotate)
         except S.StageError as e:
             raise WorkFailed(str(e)) from None
@@ -396,6 +417,8 @@ class Experiment:
     def _run(self, command: str, annotate: Callable[[dict[str, Any]], None] | None) -> dict[str, Any]:
         t0 = time.perf_counter()
         specs = plan_variants(self.images, self.opts)
+        for spec in specs:  # a folder of the workspace that is a link is refused now, before any work
+            self.ws.variant(spec.name).images
         write_json(self.ws.experiment, {"images": str(self.images), "options": self.opts.todict(),
                                         "command": command, "versions": versions()})
         self._share_pairs()

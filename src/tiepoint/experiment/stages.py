@@ -252,7 +252,7 @@ def enhance(exp: "Experiment", spec: "VariantSpec") -> StageRun:
         try:
             s = run_batch(exp.images, v.images, spec.pipeline, quality=exp.opts.jpeg_quality, jobs=1,
                           verify="first", progress=False, log=_LogFile(exp.log, spec.name),
-                          only=exp.names if exp.opts.names is not None else None)
+                          only=exp.names if exp.opts.names is not None else None, inside=exp.ws.root)
         except BatchError as e:
             raise StageError(f"{spec.name}: cannot enhance {exp.images}: {e}") from None
         if s.failed:

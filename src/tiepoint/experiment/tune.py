@@ -60,7 +60,7 @@ from ..sfm import reconstruct as R
 from ..sfm.workspace import Workspace, fingerprint, write_json
 from . import stages as S
 from .compare import (PROCESS_DIED, Experiment, ExperimentError, ExperimentOptions, VariantSpec, WorkFailed, _log,
-                      _stage_task, _worker_start, check_cameras)
+                      _stage_task, _worker_start, check_cameras, refuse_overlap)
 from .results import TUNE_GATE
 
 SWEEP = (0.004, 0.002, 0.001)
@@ -109,9 +109,18 @@ class Candidate:
     name: str
     pipeline: str = ""
     peak_threshold: float = R.COLMAP_PEAK_THRESHOLD
+    #: the detector's own options (:data:`SfmOptions.DETECTOR <tiepoint.sfm.reconstruct.SfmOptions>`), as sorted
+    #: pairs; empty: the run's
+    detector: tuple[tuple[str, Any], ...] = ()
 
     def todict(self) -> dict[str, Any]:
-        return asdict(self)
+        return {"name": self.name, "pipeline": self.pipeline, "peak_threshold": self.peak_threshold,
+                "detector": dict(self.detector)}
+
+    @property
+    def key(self) -> tuple:
+        """What makes its images and features: two candidates with one key are the same."""
+        return (self.pipeline, self.peak_threshold, self.detector)
 
     @property
     def kind(self) -> str:
@@ -145,8 +154,8 @@ def _unique(cands: list[Candidate]) -> list[Candidate]:
     """The first of candidates that would give the same images and features."""
     seen, out = set(), []
     for c in cands:
-        if (c.pipeline, c.peak_threshold) not in seen:
-            seen.add((c.pipeline, c.peak_threshold))
+        if c.key not in seen:
+            seen.add(c.key)
             out.append(c)
     return out
 
@@ -164,9 +173,9 @@ def second_round(ranked: list[dict[str, Any]], have: list[Candidate], base: floa
             out.append(Candidate(f"{r['name']}+sift-{best_t:g}", r["pipeline"], best_t))
         for name, text in NEIGHBOURS.get(r["name"], []):
             out.append(Candidate(name, str(resolve(text)), base))
-    known = {(c.pipeline, c.peak_threshold) for c in have}
+    known = {c.key for c in have}
     names = {c.name for c in have}
-    return [c for c in _unique(out) if (c.pipeline, c.peak_threshold) not in known and c.name not in names]
+    return [c for c in _unique(out) if c.key not in known and c.name not in names]
 
 
 # ------------------------------------------------------------------ sample
@@ -508,8 +517,12 @@ def tune(images: str | Path, workspace: str | Path, opts: TuneOptions | None = N
         opts = replace(opts, sfm=replace(opts.sfm, seed=seed))
     images, ws = Path(images), Workspace(workspace)
     t0 = time.perf_counter()
+    if not images.is_dir():
+        raise ExperimentError(f"{images}: not a folder of images")
+    refuse_overlap(images, ws.root)  # before the workspace (and its lock) is made
     ws.root.mkdir(parents=True, exist_ok=True)
     with ws.lock(), SampleRuns(images, ws, opts, log) as runs:  # its processes start while the sample is chosen
+        ws.claim()
         probe = Experiment(images, ws.tune, ExperimentOptions(methods=[], thresholds=[], sfm=opts.sfm), log)
         names = probe.names
         base = opts.sfm.peak_threshold
@@ -541,6 +554,8 @@ def tune(images: str | Path, workspace: str | Path, opts: TuneOptions | None = N
             f"patches, {len(sample.pairs)} pairs), features at up to {px} px")
         scoring = replace(opts, sfm=replace(opts.sfm, max_image_size=px))
         cands = first_round(opts.candidates, opts.methods, opts.pipelines, base)
+        for c in cands:  # a folder of the sample's workspace that is a link is refused now, before any work
+            runs.runs.variant(c.name).images
         rounds = [[c.name for c in cands]]
         runs.use(scoring, sample, pairs_file)
         runs.add(cands)
@@ -566,7 +581,7 @@ def tune(images: str | Path, workspace: str | Path, opts: TuneOptions | None = N
             log(f"tune: warning: {warning}")
         doc = {
             "tiepoint": __version__, "images": str(images), "version": TUNE_VERSION,
-            "choice": {k: best[k] for k in ("name", "pipeline", "peak_threshold")},
+            "choice": {k: best[k] for k in ("name", "pipeline", "peak_threshold", "detector")},
             "ranking": ranked,
             "sample": {**sample.todict(), "of": len(names), "image_size": px},
             "rounds": rounds, "seed": opts.sfm.seed, "options": opts.todict(),
@@ -641,7 +656,7 @@ class SampleRuns:
                                jobs=1, jpeg_quality=self.opts.jpeg_quality, sfm=self.opts.sfm, methods=[],
                                thresholds=[])
         c = self.known[task[0]]
-        spec = VariantSpec(c.name, c.kind, self.images, c.pipeline, c.peak_threshold)
+        spec = VariantSpec(c.name, c.kind, self.images, c.pipeline, c.peak_threshold, dict(c.detector))
         stages = ("enhance", "extract") if task[1] == "features" else ("extract", "match", "map")
         return (self.images, self.ws.tune, eo, int(pycolmap.logging.minloglevel)), spec, stages, self.opts.sfm.seed
 
@@ -763,7 +778,8 @@ def full_candidates(doc: dict[str, Any], top: int = 2) -> list[dict[str, Any]]:
     control = next((r["name"] for r in ranked if not r["pipeline"] and r["name"] != "original"), None)
     if control and control not in chosen:
         chosen.append(control)
-    return [{k: by[n][k] for k in ("name", "pipeline", "peak_threshold")} for n in chosen]
+    return [{"name": n, "pipeline": by[n]["pipeline"], "peak_threshold": by[n]["peak_threshold"],
+             "detector": by[n].get("detector") or {}} for n in chosen]
 
 
 def spearman(a: list[str], b: list[str]) -> float:

@@ -675,9 +675,10 @@ def replace_folder(part: str | os.PathLike, final: str | os.PathLike) -> None:
         shutil.rmtree(aside, ignore_errors=True)
 
 
-def write_atomic(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder
-    and a rename: readers see the old file or the whole new one, never part."""
+def write_part(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` whole to a temporary file beside ``path``
+    (``.tiepoint-*.part``, flushed to disk) and return its path, for the
+    caller to rename onto ``path`` once it has recorded it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".tiepoint-", suffix=".part", dir=path.parent)
@@ -688,6 +689,20 @@ def write_atomic(path: str | os.PathLike, data: bytes) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    return Path(tmp)
+
+
+def write_atomic(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder
+    and a rename: readers see the old file or the whole new one, never part."""
+    tmp = write_part(path, data)
+    try:
         os.replace(tmp, path)
     except BaseException:
         try:

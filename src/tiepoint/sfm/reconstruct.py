@@ -66,6 +66,11 @@ class SfmOptions:
     min_model_size: int = 3
     mapper: str = "incremental"
     loop_detection: bool = True  # sequential matching: frames that look alike far apart in time are matched too
+    #: SIFT's first octave: COLMAP's -1 doubles the image before the pyramid (four times the pixels); 0 starts at
+    #: the image's own size
+    first_octave: int = -1
+    #: DSP-SIFT: descriptors pooled over several scales (COLMAP's ``domain_size_pooling``)
+    dsp: bool = False
 
     def __post_init__(self) -> None:
         if self.camera_model not in CAMERA_MODELS:
@@ -76,6 +81,8 @@ class SfmOptions:
             raise ValueError(f"mapper {self.mapper!r} is not one of {', '.join(MAPPERS)}")
         if not self.peak_threshold > 0:
             raise ValueError("SIFT peak threshold must be positive")
+        if self.first_octave not in (-1, 0, 1):
+            raise ValueError(f"SIFT first octave must be -1, 0 or 1, not {self.first_octave!r}")
 
     def todict(self) -> dict[str, Any]:
         return asdict(self)
@@ -88,9 +95,19 @@ class SfmOptions:
         "map": ("min_model_size", "mapper"),
     }
 
+    #: options added later, in a fingerprint only where they differ from these defaults (so the stages of a
+    #: workspace made before they existed stay up to date)
+    LATER_FIELDS = {"extract": {"first_octave": -1, "dsp": False}}
+
     def fields(self, stage: str) -> dict[str, Any]:
         """The options ``stage`` depends on, for its fingerprint."""
-        return {k: getattr(self, k) for k in self.STAGE_FIELDS[stage]}
+        out = {k: getattr(self, k) for k in self.STAGE_FIELDS[stage]}
+        out.update({k: getattr(self, k) for k, default in self.LATER_FIELDS.get(stage, {}).items()
+                    if getattr(self, k) != default})
+        return out
+
+    #: the detector's options a candidate may set for itself (tune's candidates, compare's variants)
+    DETECTOR = ("first_octave", "dsp", "max_image_size")
 
 
 def extract(database: Path, image_dir: Path, names: list[str], opts: SfmOptions) -> None:
@@ -108,6 +125,8 @@ def extract(database: Path, image_dir: Path, names: list[str], opts: SfmOptions)
     eo.max_image_size = opts.max_image_size
     eo.sift.max_num_features = opts.max_features
     eo.sift.peak_threshold = opts.peak_threshold
+    eo.sift.first_octave = opts.first_octave
+    eo.sift.domain_size_pooling = opts.dsp
     ro = pycolmap.ImageReaderOptions()
     ro.camera_model = opts.camera_model
     if opts.camera_params:

@@ -29,6 +29,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -111,6 +112,17 @@ class Ledger:
                 write_json(self._stages_file, all_)
 
 
+def own_folder(path: Path) -> Path:
+    """``path``, a folder Tiepoint makes in its workspace, refused where it
+    is a symbolic link: Tiepoint never writes through a link it did not make
+    (a variant's images folder pointed at someone's photos would have them
+    replaced)."""
+    if path.is_symlink():
+        raise ValueError(f"{path}: a symbolic link (to {os.readlink(path)}) where Tiepoint keeps a folder of its "
+                         "own; remove the link (Tiepoint never writes through one in its workspace)")
+    return path
+
+
 class Variant(Ledger):
     def __init__(self, root: Path, name: str):
         super().__init__(root)
@@ -118,7 +130,7 @@ class Variant(Ledger):
 
     @property
     def images(self) -> Path:
-        return self.root / "images"
+        return own_folder(self.root / "images")
 
     @property
     def database(self) -> Path:
@@ -138,16 +150,62 @@ class Variant(Ledger):
         return self.root / "geo"
 
 
+#: what Tiepoint writes at the top of a workspace (the files a folder of someone else's must not hold)
+WORKSPACE_NAMES = ("experiment.json", "results.json", "tables.md", "report.html", "stages.json", "digests.json",
+                   "look.db", "vocab-tree.bin", "tune.json", "variants", "pairs", "tune")
+#: the mark of a folder Tiepoint made its workspace
+WORKSPACE_MARK = ".tiepoint-workspace"
+
+
 class Workspace(Ledger):
     def __init__(self, root: str | Path):
         super().__init__(Path(root))
+
+    def claim(self) -> None:
+        """Make the folder this workspace, or refuse it: a folder that holds
+        any of :data:`WORKSPACE_NAMES` must be Tiepoint's (its mark, or a
+        record of an earlier version that reads as Tiepoint's), or its files
+        would be replaced.  Held under the workspace's lock."""
+        mark = self.root / WORKSPACE_MARK
+        if mark.is_file() and not mark.is_symlink():
+            return
+        parent = Workspace(self.root.parent)
+        if self.root.name == "tune" and ((parent.root / WORKSPACE_MARK).is_file() or parent.tune_json.is_file()):
+            raise ValueError(f"{self.root}: the sample workspace of tiepoint tune in {parent.root}; choose another "
+                             "folder")
+        found = [n for n in WORKSPACE_NAMES if os.path.lexists(self.root / n)]
+        if found and not self._earlier():
+            raise ValueError(f"{self.root}: not a Tiepoint workspace, and it holds {found[0]}, which Tiepoint "
+                             "did not write and would replace; choose a new or empty folder")
+        write_atomic(mark, b'{"tiepoint workspace": 1}\n')
+
+    def _earlier(self) -> bool:
+        """Whether the folder holds a record that only Tiepoint writes (a
+        workspace of a version from before :data:`WORKSPACE_MARK`)."""
+        for name, keys in (("experiment.json", ("images", "options", "versions")),
+                           ("results.json", ("tiepoint", "variants", "timing")), ("tune.json", ("tiepoint", "version")),
+                           ("stages.json", ())):
+            try:
+                path = self.root / name
+                if path.is_symlink():
+                    continue
+                doc = json.loads(path.read_text())
+            except (OSError, ValueError):
+                continue
+            if not isinstance(doc, dict):
+                continue
+            if keys and all(k in doc for k in keys):
+                return True
+            if not keys and doc and all(isinstance(v, dict) and "fingerprint" in v for v in doc.values()):
+                return True
+        return False
 
     def lock(self) -> FolderLock:
         """The workspace's lock: ``with ws.lock():`` around a run."""
         return FolderLock(self.root, ".lock")
 
     def pairs(self, key: str) -> Path:
-        return self.root / "pairs" / f"{key}.txt"
+        return own_folder(self.root / "pairs") / f"{key}.txt"
 
     @property
     def look(self) -> Path:
@@ -164,7 +222,7 @@ class Workspace(Ledger):
 
     @property
     def tune(self) -> Path:
-        return self.root / "tune"
+        return own_folder(self.root / "tune")
 
     @property
     def tune_json(self) -> Path:
@@ -177,7 +235,7 @@ class Workspace(Ledger):
     def variant(self, name: str) -> Variant:
         if not name or "/" in name or name.startswith("."):
             raise ValueError(f"bad variant name {name!r}")
-        return Variant(self.root / "variants" / name, name)
+        return Variant(own_folder(own_folder(self.root / "variants") / name), name)
 
     @property
     def experiment(self) -> Path:
