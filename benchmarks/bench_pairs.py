@@ -20,13 +20,13 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from tiepoint.experiment import stages as S  # tiepoint first: it loads zlib before pycolmap
+from tiepoint.experiment import look  # tiepoint first: it loads zlib before pycolmap
 from tiepoint.cli import add_camera_model
 from tiepoint.geo.gps import image_fixes, projected
 from tiepoint.io.images import list_images
 from tiepoint.sfm import pairs as P
 from tiepoint.sfm import reconstruct as R
-from tiepoint.sfm.workspace import Workspace
+from tiepoint.experiment.workspace import Workspace
 
 import pycolmap  # noqa: E402
 
@@ -60,7 +60,7 @@ def main(argv: list[str]) -> None:
     ways = []
     for k in (int(x) for x in a.neighbours.split(",")):
         t = time.perf_counter()
-        pairs = sorted(S.neighbours(ws, images, names, sfm, k, lambda m: None))
+        pairs = sorted(look.neighbours(ws, images, names, sfm, k, lambda m: None))
         ways.append((f"retrieval {k}", pairs, time.perf_counter() - t))
     fixes = image_fixes(images, names)[0]
     if len(fixes) == len(names):

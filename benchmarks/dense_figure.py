@@ -15,7 +15,7 @@ import io
 import json
 from pathlib import Path
 
-from tiepoint.io.images import write_atomic
+from tiepoint.io.files import write_atomic
 from tiepoint.report.html import dense_figure
 
 

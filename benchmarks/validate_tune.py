@@ -24,12 +24,13 @@ import sys
 import time
 from pathlib import Path
 
-from tiepoint.experiment.compare import Experiment, ExperimentOptions  # tiepoint first: it loads zlib before pycolmap
+from tiepoint.experiment.compare import Experiment
+from tiepoint.experiment.options import ExperimentOptions  # tiepoint first: it loads zlib before pycolmap
 from tiepoint.cli import add_camera_model
 from tiepoint.experiment.results import rank_key
 from tiepoint.experiment.tune import TuneOptions, spearman, tune
 from tiepoint.sfm.reconstruct import SfmOptions
-from tiepoint.sfm.workspace import write_json
+from tiepoint.io.files import write_json
 
 import pycolmap  # noqa: E402
 

@@ -50,7 +50,8 @@ def experiment(survey, tmp_path_factory):
     georeferenced on the survey's targets."""
     import pycolmap
 
-    from tiepoint.experiment.compare import Experiment, ExperimentOptions
+    from tiepoint.experiment.compare import Experiment
+    from tiepoint.experiment.options import ExperimentOptions
 
     pycolmap.logging.minloglevel = 2
     ws = tmp_path_factory.mktemp("ws")

@@ -12,7 +12,8 @@ pycolmap.logging.minloglevel = 2
 def test_stages_on_a_local_cluster_give_the_local_results(survey, tmp_path, experiment):
     from distributed import Client, LocalCluster
 
-    from tiepoint.experiment.compare import Experiment, ExperimentOptions
+    from tiepoint.experiment.compare import Experiment
+    from tiepoint.experiment.options import ExperimentOptions
 
     ws_local, doc, v = experiment
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \

@@ -8,7 +8,8 @@ import numpy as np
 import pycolmap
 import pytest
 
-from tiepoint.experiment.compare import Experiment, ExperimentError, ExperimentOptions
+from tiepoint.experiment.compare import Experiment
+from tiepoint.experiment.options import ExperimentError, ExperimentOptions
 from tiepoint.sfm.reconstruct import choose_matcher
 
 pytestmark = pytest.mark.slow

@@ -16,7 +16,8 @@ import pycolmap
 import pytest
 
 from tiepoint.cli import main
-from tiepoint.experiment.compare import Experiment, ExperimentError, ExperimentOptions
+from tiepoint.experiment.compare import Experiment
+from tiepoint.experiment.options import ExperimentError, ExperimentOptions
 
 pycolmap.logging.minloglevel = 2
 
@@ -231,7 +232,7 @@ def test_listing_is_by_content_not_by_modification_time(tmp_path):
     """Stage fingerprints read the images by content: the same bytes under
     a new time are the same input, other bytes under the same size and time
     are not (the listing used the time before, and so had both wrong)."""
-    from tiepoint.experiment.stages import listing
+    from tiepoint.sfm.ledger import listing
 
     a = tmp_path / "a.jpg"
     a.write_bytes(b"\xff\xd8" + bytes(range(256)) * 40)
@@ -251,7 +252,8 @@ def test_listing_is_by_content_not_by_modification_time(tmp_path):
 def test_the_digests_are_kept_in_the_workspace_and_a_damaged_cache_costs_only_time(tmp_path):
     """Each worker process of a resumed run would read every image again to
     know it unchanged; the workspace keeps the digests by inode and times."""
-    from tiepoint.experiment import stages as S
+    from tiepoint.io.files import HashCache
+    from tiepoint.sfm import ledger as S
 
     (tmp_path / "a.jpg").write_bytes(b"\xff\xd8 first")
     cache = tmp_path / "ws" / "digests.json"
@@ -259,11 +261,11 @@ def test_the_digests_are_kept_in_the_workspace_and_a_damaged_cache_costs_only_ti
     doc = json.loads(cache.read_text())
     (entry,) = doc["files"].values()
     assert entry[-1] == true[0][2] and entry[2] == 8  # dev, inode, size, times, digest
-    S._DIGESTS.clear()  # another process: only the file's record
+    HashCache._MEMO.clear()  # another process: only the file's record
     entry[-1] = "0" * 64  # a record that says otherwise is believed while the file is the same
     cache.write_text(json.dumps(doc))
     assert S.listing(tmp_path, ["a.jpg"], cache)[0][2] == "0" * 64
-    S._DIGESTS.clear()
+    HashCache._MEMO.clear()
     cache.write_text("{not json")
     assert S.listing(tmp_path, ["a.jpg"], cache) == true  # damaged: read again
     assert json.loads(cache.read_text())["files"]

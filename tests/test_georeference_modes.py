@@ -181,7 +181,7 @@ def _dir(p):
 
 
 def test_repeats_are_warned_of_by_their_mean_as_the_table_shows_it():
-    from tiepoint.experiment.compare import _aggregate
+    from tiepoint.experiment.compare import aggregate as _aggregate
 
     def repeat(ctrl_xy, error=False):
         acc = ({"error": "no model"} if error else
@@ -349,7 +349,8 @@ def test_a_gps_tagged_survey_without_control_gives_dsm_and_orthophoto_in_its_utm
     import pyproj
     import rasterio
 
-    from tiepoint.experiment.compare import Experiment, ExperimentOptions
+    from tiepoint.experiment.compare import Experiment
+    from tiepoint.experiment.options import ExperimentOptions
     from tiepoint.experiment.synthetic import surface_distance
 
     images = tmp_path / "images"

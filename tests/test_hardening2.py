@@ -15,7 +15,7 @@ from PIL import Image
 
 from tiepoint.cli import main
 from tiepoint.runtime import FolderInUse, FolderLock
-from tiepoint.sfm.workspace import Workspace
+from tiepoint.experiment.workspace import Workspace
 
 
 def _photos(folder: Path, n: int = 3, size=(96, 64)) -> Path:

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tiepoint.io.images import (ImageError, encode_like, jpeg_metadata, read_image, write_atomic, write_like)
+from tiepoint.io.files import write_atomic
+from tiepoint.io.images import ImageError, encode_like, jpeg_metadata, read_image, write_like
 
 XMP = (b"http://ns.adobe.com/xap/1.0/\x00<x:xmpmeta xmlns:x='adobe:ns:meta/'><rdf:RDF "
        b"xmlns:rdf='http://www.w3.org/1999/02/22-rdf-syntax-ns#'><rdf:Description "

@@ -39,7 +39,7 @@ def test_numbers_equal_results_json(report):
     for name, key, value in acc:
         assert float(value) == by[name]["accuracy"][key], (name, key)
     assert doc["summary"]["text"] in text.replace("&#x27;", "'")
-    assert doc["report"]["seconds"] > 0
+    assert re.search(r"This report took [0-9.]+ s", text)  # said on the page: the report writes nothing else
 
 
 def _shown(text):

@@ -198,7 +198,8 @@ def test_raw_and_tiff_of_the_same_name_are_refused(tmp_path):
 
 
 def test_experiment_refuses_raw_with_a_way_forward(tmp_path):
-    from tiepoint.experiment.compare import Experiment, ExperimentError, ExperimentOptions
+    from tiepoint.experiment.compare import Experiment
+    from tiepoint.experiment.options import ExperimentError, ExperimentOptions
 
     src = tmp_path / "in"
     src.mkdir()

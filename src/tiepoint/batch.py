@@ -43,9 +43,10 @@ from typing import Any, Callable, Iterable
 import numpy as np
 
 from . import __version__
-from .io.images import (DEFAULT_MAX_PIXELS, FORMAT_SUFFIXES, NOT_A_FILE, ImageError, encode_like, file_identity,
-                        list_images, metadata_blocks, open_regular, output_name, read_image, remove_stale_parts,
-                        scan_images, sha256_file, tiff_ifd0, write_atomic, write_part)
+from .io.files import (NOT_A_FILE, file_identity, open_regular, remove_stale_parts, sha256_file, write_atomic,
+                       write_part)
+from .io.images import (DEFAULT_MAX_PIXELS, FORMAT_SUFFIXES, ImageError, encode_like, list_images, metadata_blocks,
+                        output_name, read_image, scan_images, tiff_ifd0)
 from .runtime import FolderInUse, FolderLock, die_with_starter
 from .text import printable
 
@@ -618,7 +619,7 @@ def _run(root: Path, pairs, pipeline, quality, jobs, scheduler, verify, max_pixe
             seen_cameras.add(key)
         tasks.append(Task(rel, str(s), str(d), check))
     summary.check_seconds = time.perf_counter() - t0
-    bar = _progress(len(tasks), progress, log)
+    bar = progress_bar(len(tasks), progress, log)
     try:
         for outcome in _execute(tasks, pipeline, quality, max_pixels, jobs, scheduler, summary):
             if outcome.status == "done":
@@ -692,7 +693,7 @@ def _warm_worker() -> None:
     enhance(np.zeros((8, 8, 3), np.uint8), "proposed")
 
 
-def _progress(n: int, progress: bool | None, log):
+def progress_bar(n: int, progress: bool | None, log):
     if progress is None:
         progress = hasattr(log, "isatty") and log.isatty()
     if not progress or n == 0:

@@ -25,7 +25,8 @@ from typing import Any, Callable, NoReturn
 from . import __version__
 from .methods.registry import POSITIVE, Range
 from .runtime import FolderInUse, FolderLock
-from .sfm.workspace import Workspace, strict_json
+from .experiment.workspace import Workspace
+from .io.files import strict_json
 from .text import printable
 
 
@@ -368,7 +369,7 @@ def _pipelines(args: argparse.Namespace) -> dict[str, str]:
 
 
 def _experiment_options(args: argparse.Namespace):
-    from .experiment.compare import DEFAULT_SWEEP, ExperimentOptions
+    from .experiment.options import DEFAULT_SWEEP, ExperimentOptions
 
     sfm = _sfm_options(args)
     if args.no_control:
@@ -613,7 +614,7 @@ def _tune_options(args: argparse.Namespace, sfm):
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
-    from .experiment.compare import ExperimentError, WorkFailed
+    from .experiment.options import ExperimentError, WorkFailed
     from .experiment.tune import tune
 
     _quiet_colmap(args.verbose)
@@ -659,7 +660,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from .experiment.compare import Experiment, ExperimentError, WorkFailed
+    from .experiment.compare import Experiment
+    from .experiment.options import ExperimentError, WorkFailed
 
     _quiet_colmap(args.verbose)
     command = " ".join(["tiepoint"] + sys.argv[1:])
@@ -683,7 +685,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_dense(args: argparse.Namespace) -> int:
-    from .experiment.compare import Experiment, ExperimentError, WorkFailed
+    from .experiment.compare import Experiment
+    from .experiment.options import ExperimentError, WorkFailed
     from .sfm.dense import DenseError, dense_reconstruct
 
     _quiet_colmap(args.verbose)
@@ -745,9 +748,10 @@ def cmd_report(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     import time
 
-    from .batch import _progress
-    from .experiment.compare import Experiment, ExperimentOptions
-    from .experiment.compare import _log as log
+    from .batch import progress_bar as _progress
+    from .experiment.compare import Experiment
+    from .experiment.options import ExperimentOptions
+    from .experiment.context import log
     from .experiment.synthetic import DRONE_LENS, SurveySpec, foreign_image, make_survey, open_survey, survey_problem
     from .sfm.reconstruct import SfmOptions
 

@@ -260,3 +260,108 @@ def die_with_starter() -> None:
         os._exit(1)
 
     threading.Thread(target=watch, name="die-with-starter", daemon=True).start()
+
+
+# ------------------------------------------------------------------ pools
+
+
+def cores() -> int:
+    """The cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def available_memory() -> int | None:
+    """Bytes of memory the system can give without swapping (Linux's
+    MemAvailable), None where it does not say."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def pool_size(jobs: int, work: int, per_worker: int = 0) -> int:
+    """How many processes to start for ``work`` tasks: ``jobs`` (0: one per
+    core), but never more than the tasks, nor the cores (``--jobs 1000``
+    starts as many as the machine runs at once, not a thousand), nor what
+    the available memory holds at ``per_worker`` bytes each; at least 1."""
+    n = min(jobs or cores(), cores(), max(work, 1))
+    free = available_memory() if per_worker > 0 else None
+    if free is not None:
+        n = min(n, max(1, free // per_worker))
+    return max(1, n)
+
+
+def _start_worker(parent: int, level: int | None, initializer, initargs: tuple) -> None:
+    die_with_parent(parent)
+    if level is not None:
+        import pycolmap
+
+        pycolmap.logging.minloglevel = level
+    if initializer is not None:
+        initializer(*initargs)
+
+
+def process_pool(workers: int, initializer=None, initargs: tuple = (), colmap_log: int | None = None,
+                 context: str = "spawn", preload: tuple[str, ...] = ()):
+    """A pool of ``workers`` processes (:func:`pool_size`) that die with this
+    one (``kill -9`` included), with COLMAP's log level ``colmap_log`` where
+    given, then ``initializer``; started by ``spawn``, or by a fork server
+    that has imported ``preload`` (workers start warm), where the platform
+    has one."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    try:
+        ctx = multiprocessing.get_context(context)
+        if context == "forkserver" and preload:
+            ctx.set_forkserver_preload(list(preload))
+    except ValueError:
+        ctx = multiprocessing.get_context("spawn")
+    return ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_start_worker,
+                               initargs=(os.getpid(), colmap_log, initializer, initargs))
+
+
+class SchedulerError(ValueError):
+    """A Dask scheduler address that cannot be used; one line."""
+
+
+def scheduler_address(text: str) -> str:
+    """A Dask scheduler address as ``--scheduler`` takes it
+    (``tcp://host:port``, ``host:port``, ``tls://...``), checked before any
+    work: SchedulerError names what is wrong."""
+    import re
+
+    m = re.fullmatch(r"(?:(tcp|tls|inproc|ucx)://)?([A-Za-z0-9._\-]+|\[[0-9A-Fa-f:]+\]):(\d{1,5})/?", text.strip())
+    if not m or not 0 < int(m.group(3)) < 65536:
+        raise SchedulerError(f"{text!r} is not a scheduler address (tcp://HOST:PORT, e.g. tcp://10.0.0.5:8786)")
+    return text.strip()
+
+
+#: seconds to wait for a Dask scheduler to answer
+SCHEDULER_TIMEOUT = 10
+
+
+def dask_client(scheduler):
+    """``(client, owned)``: a ``distributed.Client`` for ``scheduler`` (an
+    address, connected within :data:`SCHEDULER_TIMEOUT` seconds, owned: the
+    caller closes it) or the client given (not owned).  SchedulerError where
+    Dask is missing or the scheduler does not answer."""
+    try:
+        from distributed import Client
+    except ImportError:
+        raise SchedulerError("--scheduler needs Dask: pip install 'tiepoint[dask]'") from None
+    if isinstance(scheduler, Client):
+        return scheduler, False
+    address = scheduler_address(str(scheduler))
+    try:
+        return Client(address, timeout=SCHEDULER_TIMEOUT), True
+    except (OSError, TimeoutError) as e:
+        raise SchedulerError(f"--scheduler {address}: no scheduler answered within {SCHEDULER_TIMEOUT} s "
+                             f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None

@@ -65,7 +65,8 @@ import pycolmap
 from PIL import Image, TiffImagePlugin
 
 from ..degrade import low_light, vignette
-from ..io.images import list_images, write_atomic
+from ..io.files import write_atomic
+from ..io.images import list_images
 
 #: bump when the same spec would render other files, so a kept survey is rendered again
 RENDERER = 3  # 3: the true camera is RADIAL (k2 = 0 for a one-term lens); the images are those of 2

@@ -40,8 +40,6 @@ they win sparse ones), nor georeferencing accuracy.
 from __future__ import annotations
 
 import math
-import multiprocessing
-import os
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -53,15 +51,20 @@ import numpy as np
 import pycolmap
 
 from .. import __version__
-from ..io.images import list_images, long_side
+from ..io.files import fingerprint, write_json
+from ..io.images import long_side
 from ..methods import METHODS, resolve
+from ..runtime import pool_size, process_pool
 from ..sfm import pairs as P
 from ..sfm import reconstruct as R
-from ..sfm.workspace import Workspace, fingerprint, write_json
+from ..sfm.ledger import StageError
+from . import look
 from . import stages as S
-from .compare import (PROCESS_DIED, Experiment, ExperimentError, ExperimentOptions, VariantSpec, WorkFailed, _log,
-                      _stage_task, _worker_start, check_cameras, refuse_overlap)
+from .compare import Experiment, check_cameras
+from .context import StageContext, log as default_log, refuse_overlap
+from .options import PROCESS_DIED, ExperimentError, ExperimentOptions, VariantSpec, WorkFailed
 from .results import TUNE_GATE
+from .workspace import Workspace
 
 SWEEP = (0.004, 0.002, 0.001)
 TUNE_VERSION = 6  # bump when the sample or the score would change
@@ -508,13 +511,90 @@ class TuneOptions:
         return d
 
 
+def check_options(opts: TuneOptions) -> None:
+    """Refuse options that cannot give an answer, before any work."""
+    if (opts.sample and opts.sample < 3) or opts.patch < 3:
+        raise TuneError("the sample needs at least 3 images and patches of at least 3")
+    if opts.top < 1:
+        raise TuneError(f"the places to settle (--top) must be at least 1, not {opts.top}")
+    if opts.image_size and not SAMPLE_IMAGE_MIN <= opts.image_size <= opts.sfm.max_image_size:
+        raise TuneError(f"the sample image size must be 0 (automatic) or from {SAMPLE_IMAGE_MIN} px to the "
+                        f"full run's --max-image-size ({opts.sfm.max_image_size}), not {opts.image_size}")
+
+
+@dataclass
+class Drawn:
+    """The sample a tune drew: the images and pairs, the size its features
+    are taken at (``px``), the pairs file, and whether the appearance
+    neighbours chose it."""
+
+    sample: Sample
+    px: int
+    pairs_file: Path
+    by_appearance: bool
+
+
+def draw_sample(probe: StageContext, ws: Workspace, opts: TuneOptions, log: Callable[[str], None]) -> Drawn:
+    """The sample of the images ``probe`` lists (:func:`choose_sample`):
+    by the GPS of their EXIF (read once, by the probe) where every image
+    has a fix, as consecutive frames, else by appearance
+    (:func:`~tiepoint.experiment.look.neighbours`); its pairs written
+    into the workspace."""
+    names, images = probe.names, probe.images
+    size = opts.sample or sample_size(len(names))
+    if size < 3:
+        raise TuneError("the sample needs at least 3 images and patches of at least 3")
+    positions: dict[str, np.ndarray] = {}
+    neighbours = None
+    frames = R.choose_matcher(names, False, opts.sfm.matcher) == "sequential"
+    if len(names) > size:
+        from ..geo.gps import projected
+
+        positions = projected(probe.control.fixes)[0]
+        if len(positions) != len(names) and not frames:
+            neighbours = look.neighbours(ws, images, names, opts.sfm, max(opts.patch, 10), log)
+    sample = choose_sample(names, size, opts.patch, positions, neighbours, frames)
+    px = opts.image_size or sample_image_size(opts.sfm.max_image_size, long_side(images, sample.images))
+    pairs_file = ws.pairs(f"tune-{fingerprint(sample.pairs)}")
+    if not pairs_file.exists():
+        P.write_pairs(pairs_file, sample.pairs)
+    log(f"tune: sample of {len(sample.images)} of {len(names)} images ({sample.how}, {len(sample.patches)} "
+        f"patches, {len(sample.pairs)} pairs), features at up to {px} px")
+    return Drawn(sample, px, pairs_file, neighbours is not None)
+
+
+def _rounds(runs: "SampleRuns", opts: TuneOptions, sample: Sample) -> tuple[list[dict[str, Any]], list[list[str]]]:
+    """The first round, then the refine round built on its order; the
+    ranking of every candidate and the names of each round's."""
+    base = opts.sfm.peak_threshold
+    cands = first_round(opts.candidates, opts.methods, opts.pipelines, base)
+    for c in cands:  # a folder of the sample's workspace that is a link is refused now, before any work
+        runs.runs.variant(c.name).images
+    rounds = [[c.name for c in cands]]
+    runs.add(cands)
+    # the refine round as it will be if the first round's best pass the gate: its features are extracted
+    # on any process the mappings leave free
+    ahead = second_round(rank(runs.rows()), cands, base) if opts.refine else []
+    ranked = runs.settle(refine_needs(base) if opts.refine else needs(opts.top), ahead)
+    answered(ranked, sample)  # before a refine round built on an order that means nothing (more
+    # candidates can only raise the best registration, so once is enough)
+    if opts.refine:
+        extra = second_round(ranked, cands, base)
+        if extra:
+            rounds.append([c.name for c in extra])
+            runs.add(extra)
+        ranked = runs.settle(needs(opts.top))
+    return ranked, rounds
+
+
 def tune(images: str | Path, workspace: str | Path, opts: TuneOptions | None = None,
-         log: Callable[[str], None] = _log, seed: int | None = None) -> dict[str, Any]:
+         log: Callable[[str], None] = default_log, seed: int | None = None) -> dict[str, Any]:
     """Rank the candidates on a sample and write ``WORKSPACE/tune.json``
     (see the module docstring); returns its content."""
     opts = opts or TuneOptions()
     if seed is not None:
         opts = replace(opts, sfm=replace(opts.sfm, seed=seed))
+    check_options(opts)
     images, ws = Path(images), Workspace(workspace)
     t0 = time.perf_counter()
     if not images.is_dir():
@@ -523,70 +603,27 @@ def tune(images: str | Path, workspace: str | Path, opts: TuneOptions | None = N
     ws.root.mkdir(parents=True, exist_ok=True)
     with ws.lock(), SampleRuns(images, ws, opts, log) as runs:  # its processes start while the sample is chosen
         ws.claim()
-        probe = Experiment(images, ws.tune, ExperimentOptions(methods=[], thresholds=[], sfm=opts.sfm), log)
-        names = probe.names
-        base = opts.sfm.peak_threshold
-        size = opts.sample or sample_size(len(names))
-        if size < 3 or opts.patch < 3:
-            raise TuneError("the sample needs at least 3 images and patches of at least 3")
-        if opts.top < 1:
-            raise TuneError(f"the places to settle (--top) must be at least 1, not {opts.top}")
-        if opts.image_size and not SAMPLE_IMAGE_MIN <= opts.image_size <= opts.sfm.max_image_size:
-            raise TuneError(f"the sample image size must be 0 (automatic) or from {SAMPLE_IMAGE_MIN} px to the "
-                            f"full run's --max-image-size ({opts.sfm.max_image_size}), not {opts.image_size}")
+        probe = StageContext.open(images, ws.tune, ExperimentOptions(methods=[], thresholds=[], sfm=opts.sfm), log)
         # tune.json is the answer of the last tune that finished: not of this one until it does
         ws.tune_json.unlink(missing_ok=True)
-        positions: dict[str, np.ndarray] = {}
-        neighbours = None
-        frames = R.choose_matcher(names, False, opts.sfm.matcher) == "sequential"
-        if len(names) > size:
-            from ..geo.gps import image_fixes, projected
-
-            positions = projected(image_fixes(images, names)[0])[0]
-            if len(positions) != len(names) and not frames:
-                neighbours = S.neighbours(ws, images, names, opts.sfm, max(opts.patch, 10), log)
-        sample = choose_sample(names, size, opts.patch, positions, neighbours, frames)
-        px = opts.image_size or sample_image_size(opts.sfm.max_image_size, long_side(images, sample.images))
-        pairs_file = ws.pairs(f"tune-{fingerprint(sample.pairs)}")
-        if not pairs_file.exists():
-            P.write_pairs(pairs_file, sample.pairs)
-        log(f"tune: sample of {len(sample.images)} of {len(names)} images ({sample.how}, {len(sample.patches)} "
-            f"patches, {len(sample.pairs)} pairs), features at up to {px} px")
-        scoring = replace(opts, sfm=replace(opts.sfm, max_image_size=px))
-        cands = first_round(opts.candidates, opts.methods, opts.pipelines, base)
-        for c in cands:  # a folder of the sample's workspace that is a link is refused now, before any work
-            runs.runs.variant(c.name).images
-        rounds = [[c.name for c in cands]]
-        runs.use(scoring, sample, pairs_file)
-        runs.add(cands)
-        # the refine round as it will be if the first round's best pass the gate: its features are extracted
-        # on any process the mappings leave free
-        ahead = second_round(rank(runs.rows()), cands, base) if opts.refine else []
-        ranked = runs.settle(refine_needs(base) if opts.refine else needs(opts.top), ahead)
-        answered(ranked, sample)  # before a refine round built on an order that means nothing (more
-        # candidates can only raise the best registration, so once is enough)
-        if opts.refine:
-            extra = second_round(ranked, cands, base)
-            if extra:
-                rounds.append([c.name for c in extra])
-                runs.add(extra)
-            ranked = runs.settle(needs(opts.top))
+        drawn = draw_sample(probe, ws, opts, log)
+        runs.use(replace(opts, sfm=replace(opts.sfm, max_image_size=drawn.px)), drawn.sample, drawn.pairs_file)
+        ranked, rounds = _rounds(runs, opts, drawn.sample)
         unmapped = [r["name"] for r in ranked if not r["mapped"]]
         log(f"tune: {len(ranked) - len(unmapped)} of {len(ranked)} candidates mapped on the sample"
             + (f"; not {', '.join(unmapped)}: they could not change the choice, the next {opts.top} or the "
                "control" if unmapped else ""))
-        best = ranked[0]
         warning = near_limit(ranked, opts.sfm.max_features)
         if warning:
             log(f"tune: warning: {warning}")
         doc = {
             "tiepoint": __version__, "images": str(images), "version": TUNE_VERSION,
-            "choice": {k: best[k] for k in ("name", "pipeline", "peak_threshold", "detector")},
+            "choice": {k: ranked[0][k] for k in ("name", "pipeline", "peak_threshold", "detector")},
             "ranking": ranked,
-            "sample": {**sample.todict(), "of": len(names), "image_size": px},
+            "sample": {**drawn.sample.todict(), "of": len(probe.names), "image_size": drawn.px},
             "rounds": rounds, "seed": opts.sfm.seed, "options": opts.todict(),
             "stage_seconds": {**{k: float(ws.stages().get(k, {}).get("seconds", 0.0)) for k in ("look", "neighbours")
-                                 if neighbours is not None}, **runs.seconds},
+                                 if drawn.by_appearance}, **runs.seconds},
             "warnings": [warning] if warning else [],
             "predicts": "registered images and sparse 3D points of a full run with the same options; "
                         "not dense points or georeferencing accuracy",
@@ -622,16 +659,15 @@ class SampleRuns:
         self.measured: dict[str, dict[str, Any]] = {}  # their measures
         self.done: dict[tuple[str, str], float] = {}  # (candidate, "features" or "mapping"): its stage seconds
         self.flight: dict[tuple[str, str], Any] = {}  # the same, running
-        self.failed: dict[tuple[str, str], S.StageError] = {}  # the same, failed (spare work: kept until needed)
+        self.failed: dict[tuple[str, str], StageError] = {}  # the same, failed (spare work: kept until needed)
         self.known: dict[str, Candidate] = {}  # every candidate work was started for
-        self.jobs = max(1, opts.jobs or os.cpu_count() or 1)
+        self.jobs = pool_size(opts.jobs, SAMPLE_TASKS, SAMPLE_MEMORY)
         self.pool: ProcessPoolExecutor | None = None
+        self.ctx: StageContext | None = None  # the sample's, once it is known
 
     def __enter__(self) -> "SampleRuns":
         if self.jobs > 1:
-            ctx = multiprocessing.get_context("spawn")
-            self.pool = ProcessPoolExecutor(max_workers=self.jobs, mp_context=ctx, initializer=_worker_start,
-                                            initargs=(os.getpid(), int(pycolmap.logging.minloglevel)))
+            self.pool = process_pool(self.jobs, colmap_log=int(pycolmap.logging.minloglevel))
             for _ in range(self.jobs):  # start the processes now (their imports), not when the sample is known
                 self.pool.submit(_ready)
         return self
@@ -649,16 +685,15 @@ class SampleRuns:
     def use(self, opts: TuneOptions, sample: Sample, pairs_file: Path) -> None:
         """The sample, its pairs and the options its runs take."""
         self.opts, self.sample, self.pairs_file = opts, sample, pairs_file
+        eo = ExperimentOptions(names=sample.images, pairs=pairs_file, quality=False, georeference=False,
+                               jobs=1, jpeg_quality=opts.jpeg_quality, sfm=opts.sfm, methods=[], thresholds=[])
+        self.ctx = StageContext.open(self.images, self.ws.tune, eo, self.log, inside=self.ws.root)
 
     def _work(self, task: tuple[str, str]) -> tuple:
-        assert self.sample is not None
-        eo = ExperimentOptions(names=self.sample.images, pairs=self.pairs_file, quality=False, georeference=False,
-                               jobs=1, jpeg_quality=self.opts.jpeg_quality, sfm=self.opts.sfm, methods=[],
-                               thresholds=[])
+        assert self.ctx is not None
         c = self.known[task[0]]
         spec = VariantSpec(c.name, c.kind, self.images, c.pipeline, c.peak_threshold, dict(c.detector))
-        stages = ("enhance", "extract") if task[1] == "features" else ("extract", "match", "map")
-        return (self.images, self.ws.tune, eo, int(pycolmap.logging.minloglevel)), spec, stages, self.opts.sfm.seed
+        return self.ctx, spec, FEATURES if task[1] == "features" else MAPPING
 
     def _ensure(self, needed: list[tuple[str, str]], spare: list[tuple[str, str]] = ()) -> None:
         """Until every ``needed`` task is done: start the needed ones, then
@@ -690,7 +725,7 @@ class SampleRuns:
                         del self.flight[t]
                         try:
                             self.done[t] = f.result()
-                        except S.StageError as e:  # raised when, and only if, the ranking needs the task
+                        except StageError as e:  # raised when, and only if, the ranking needs the task
                             self.failed[t] = e
             except BrokenProcessPool:
                 raise WorkFailed(PROCESS_DIED.replace("the variants", "the sample")) from None
@@ -699,7 +734,7 @@ class SampleRuns:
     def _finish(result: Callable[[], float]) -> float:
         try:
             return result()
-        except S.StageError as e:
+        except StageError as e:
             raise WorkFailed(str(e)) from None
 
     def add(self, cands: list[Candidate]) -> None:
@@ -751,21 +786,19 @@ def _ready() -> None:
     """Nothing: a process of the pool that runs it has started."""
 
 
-def _sample_stages(job: tuple, spec: VariantSpec, stages: tuple[str, ...], seed: int) -> float:
-    """Stages of one candidate on the sample, each after the one before
-    (an enhance stage only for an enhancement); their stage seconds, the
-    extraction's counted only where it is not just the record that
-    matching starts from."""
-    runs: list[S.StageRun] = []
-    total = 0.0
-    for st in stages:
-        if st == "enhance" and spec.kind != "enhanced":
-            continue
-        deps = (runs[-1],) if st in ("match", "map") else ()
-        runs.append(_stage_task(job, spec, st, seed if st == "map" else None, *deps))
-        if not (st == "extract" and "match" in stages):
-            total += runs[-1].seconds
-    return total
+#: the stages of a candidate's features on the sample, and of its mapping (its extraction only read back)
+FEATURES, MAPPING = ("enhance", "extract"), ("extract", "match", "map")
+#: the most sample tasks at once (a pool is not started larger), and the memory one may take
+SAMPLE_TASKS, SAMPLE_MEMORY = 16, 1 << 30
+
+
+def _sample_stages(ctx: StageContext, spec: VariantSpec, stages: tuple[str, ...]) -> float:
+    """Stages of one candidate on the sample (:func:`~tiepoint.experiment.stages.plan`'s
+    steps of ``stages``: an enhance stage only for an enhancement), each
+    after the one before; their stage seconds, the extraction's counted
+    only where it is not just the record that matching starts from."""
+    runs = S.run_steps(ctx, spec, S.plan(ctx, spec, only=stages))
+    return sum(r.seconds for k, r in runs.items() if not (k == "extract" and "match" in stages))
 
 
 def full_candidates(doc: dict[str, Any], top: int = 2) -> list[dict[str, Any]]:
@@ -815,7 +848,7 @@ def bore_out(tuned: dict[str, Any], results: dict[str, Any]) -> dict[str, Any]:
 
 
 def auto_compare(images: str | Path, workspace: str | Path, opts: ExperimentOptions, tune_opts: TuneOptions,
-                 top: int = 2, command: str = "", log: Callable[[str], None] = _log) -> dict[str, Any]:
+                 top: int = 2, command: str = "", log: Callable[[str], None] = default_log) -> dict[str, Any]:
     """``compare --auto``: ``tune``, then the full experiment of the original,
     the ``top`` candidates and the control only; ``results.json`` gains the
     tune's document (``"tune"``) and how the full runs bore it out

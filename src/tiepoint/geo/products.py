@@ -19,8 +19,7 @@ from typing import Any
 
 import pycolmap
 
-from ..io.images import remove_stale_parts, replace_folder, write_atomic
-from ..sfm.workspace import write_json
+from ..io.files import remove_stale_parts, replace_folder, write_atomic, write_json
 
 #: what ``georeference`` writes into its output folder besides ``model/``: the rasters (with images) and
 #: the record, written last, so that a folder with a record is complete

@@ -21,14 +21,11 @@
 
 from __future__ import annotations
 
-import hashlib
 import io
 import os
 import re
-import shutil
 import stat
 import struct
-import tempfile
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,6 +35,7 @@ import numpy as np
 from PIL import Image
 
 from ..text import printable
+from .files import NOT_A_FILE, TooLarge, open_regular, read_file, write_atomic
 
 Image.MAX_IMAGE_PIXELS = None  # our own limit applies, before decoding
 
@@ -93,71 +91,12 @@ def output_name(path: Path) -> Path:
     return path.with_suffix(".tif") if path.suffix.lower() in RAW_SUFFIXES else path
 
 
-NOT_A_FILE = "not a regular file (a folder, a named pipe, a device or a socket): never read"
-
-
 def max_bytes(max_pixels: int) -> int:
     """The largest file an image of ``max_pixels`` can be: uncompressed at
     16 bits in eight channels (or four, with a pyramid), plus 64 MiB of
     metadata.  A larger file is refused before it is read, so a huge or
     sparse file costs no memory."""
     return max_pixels * 16 + (64 << 20)
-
-
-class _TooLarge(OSError):
-    pass
-
-
-def open_regular(path: str | os.PathLike) -> int:
-    """A descriptor of ``path`` for reading, or OSError where it is not a
-    regular file.  Opened without blocking, so a named pipe put in a file's
-    place cannot hang the open, and checked on the descriptor itself, so a
-    swap after any earlier check does not matter."""
-    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
-    if not stat.S_ISREG(os.fstat(fd).st_mode):
-        os.close(fd)
-        raise OSError(0, NOT_A_FILE)
-    return fd
-
-
-def file_identity(st: os.stat_result) -> list[int]:
-    """What says a file is the one seen before: its device and inode, size,
-    and both times (the change time cannot be set back, so a file replaced
-    by another of the same size and modification time is not the same)."""
-    return [st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns]
-
-
-def sha256_open(f, size: int) -> str:
-    """SHA-256 of the first ``size`` bytes of the open file ``f`` (fewer
-    where it ends first), read in blocks of 1 MiB."""
-    h, left = hashlib.sha256(), size
-    while left > 0 and (block := f.read(min(left, 1 << 20))):
-        h.update(block)
-        left -= len(block)
-    return h.hexdigest()
-
-
-def sha256_file(path: str | os.PathLike) -> str:
-    """SHA-256 of a regular file as large as it is when opened (OSError for
-    anything but a regular file: see :func:`open_regular`)."""
-    fd = open_regular(path)
-    with os.fdopen(fd, "rb") as f:
-        return sha256_open(f, os.fstat(fd).st_size)
-
-
-def read_file(path: str | os.PathLike, limit: int) -> bytes:
-    """The bytes of a regular file of at most ``limit`` bytes: OSError for
-    anything else, and for a file that holds more than its size said when
-    it was opened (one being written, or a /proc file, which says 0)."""
-    fd = open_regular(path)
-    with os.fdopen(fd, "rb") as f:
-        size = os.fstat(fd).st_size
-        if size > limit:
-            raise _TooLarge(size)
-        raw = f.read(size + 1)
-    if len(raw) > size:
-        raise OSError(0, f"holds more than the {size} bytes its size says (still being written?)")
-    return raw
 
 
 def _fail(path: Path, why: str) -> ImageError:
@@ -173,7 +112,7 @@ def read_image(path: str | os.PathLike, max_pixels: int = DEFAULT_MAX_PIXELS) ->
     path = Path(path)
     try:
         raw = read_file(path, max_bytes(max_pixels))
-    except _TooLarge as e:
+    except TooLarge as e:
         raise _fail(path, f"{e.args[0]} bytes or more, more than an image of at most {max_pixels} pixels can "
                           f"take ({max_bytes(max_pixels)} bytes: 16 bits in 8 channels, plus 64 MiB)") from None
     except OSError as e:
@@ -630,86 +569,6 @@ def metadata_blocks(data: bytes, fmt: str) -> list:
     out.append(exif.get(34675))  # ICC profile
     out.append(exif.get(700))  # XMP
     return out
-
-
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-_UMASK = _umask()
-
-
-def remove_stale_parts(root: str | os.PathLike) -> int:
-    """Delete the temporary files (``.tiepoint-*.part``) of :func:`write_atomic`
-    that an interrupted run left under ``root``.  Only for the holder of the
-    folder's lock: another run's are in flight."""
-    n = 0
-    if not Path(root).is_dir():
-        return 0
-    for dirpath, _, files in os.walk(root):
-        for name in files:
-            if name.startswith(".tiepoint-") and name.endswith(".part"):
-                try:
-                    os.unlink(os.path.join(dirpath, name))
-                    n += 1
-                except OSError:
-                    pass
-    return n
-
-
-def replace_folder(part: str | os.PathLike, final: str | os.PathLike) -> None:
-    """Put the complete folder ``part`` in the place of ``final`` (a folder,
-    a file, a link or nothing), the folder's own ``write_atomic``: the old
-    one is moved aside first (into ``.tiepoint-old-*`` beside it) and
-    removed last, so an interruption leaves the old one or the new one in
-    place, or, between the two renames, the old one aside."""
-    final = Path(final)
-    aside = None
-    if final.exists() or final.is_symlink():
-        aside = Path(tempfile.mkdtemp(prefix=".tiepoint-old-", dir=final.parent))
-        final.rename(aside / final.name)
-    Path(part).rename(final)
-    if aside is not None:
-        shutil.rmtree(aside, ignore_errors=True)
-
-
-def write_part(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` whole to a temporary file beside ``path``
-    (``.tiepoint-*.part``, flushed to disk) and return its path, for the
-    caller to rename onto ``path`` once it has recorded it."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tiepoint-", suffix=".part", dir=path.parent)
-    try:
-        if hasattr(os, "fchmod"):  # mkstemp's 0600 would hide outputs from other users and tools
-            os.fchmod(fd, 0o666 & ~_UMASK)
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    return Path(tmp)
-
-
-def write_atomic(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder
-    and a rename: readers see the old file or the whole new one, never part."""
-    tmp = write_part(path, data)
-    try:
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
 
 
 def write_like(path: str | os.PathLike, source: SourceImage, pixels: np.ndarray, jpeg_quality: int = 95) -> None:

@@ -32,11 +32,12 @@ from ..experiment.results import (ACCURACY_ROWS, DENSE_ROWS, DSM_ROW, EDGE_NOTE,
                                   spread_of, summarise, tune_full_ranks, tune_sample, tune_verdict, tune_warnings,
                                   winner_text)
 from ..io.colmap_arrays import load_points
-from ..io.images import IMAGE_SUFFIXES, ImageError, read_image, write_atomic
+from ..io.files import write_atomic
+from ..io.images import IMAGE_SUFFIXES, ImageError, read_image
 from ..methods.colour import grey8
 from ..metrics import sobel_edges
 from ..sfm.reconstruct import read_model
-from ..sfm.workspace import Workspace, write_json
+from ..experiment.workspace import Workspace
 from . import plots
 from .schema import inside, load_results
 
@@ -457,7 +458,7 @@ def build_report(workspace: str | Path) -> Path:
     ws = Workspace(workspace)
     doc = load_results(ws.results)
     vs = doc["variants"]
-    summary = summarise(vs, doc.get("control"))
+    summary = summarise(vs, doc.get("control"))  # said afresh from the variants (an old file's text may be stale)
     winners = summary["winners"]
     enhanced = [v for v in vs if v["kind"] == "enhanced"]
     parts = [f"<!doctype html><html lang='en'><head><meta charset='utf-8'>"
@@ -468,7 +469,8 @@ def build_report(workspace: str | Path) -> Path:
              f"Tiepoint {_esc(doc['tiepoint'])}, pycolmap {_esc(doc['versions']['pycolmap'])}</p>",
              "<h2>Summary</h2>", f"<div class='summary' id='summary'><p>{_esc(summary['text'])}</p><ul>"]
     for k, names in winners.items():
-        parts.append(f"<li>Best {_esc(WINNER_ROWS[k].short)}: {_esc(winner_text(names, vs))}</li>")
+        if k in WINNER_ROWS:  # a hand-edited measure the report does not know is not shown
+            parts.append(f"<li>Best {_esc(WINNER_ROWS[k].short)}: {_esc(winner_text(names, vs))}</li>")
     parts.append("</ul></div>")
     if control_holds(vs, doc.get("control")):
         parts.append(f"<p class='warn'>The threshold control <b>{_esc(doc['control'])}</b> (the original images "
@@ -517,8 +519,6 @@ def build_report(workspace: str | Path) -> Path:
               f"<pre>{_esc(json.dumps(doc['options'], indent=1))}</pre>",
               f"<pre>{_esc(json.dumps(doc['versions'], indent=1))}</pre>",
               "</body></html>"]
-    out = ws.root / "report.html"
+    out = ws.report
     write_atomic(out, "\n".join(parts).encode("utf-8"))
-    doc["report"] = {"path": str(out), "seconds": time.perf_counter() - t0}
-    write_json(ws.results, doc)
     return out

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from ..io.images import write_atomic
+from ..io.files import write_atomic
 
 Pair = tuple[str, str]
 

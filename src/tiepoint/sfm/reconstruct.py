@@ -19,7 +19,7 @@ import numpy as np
 import pycolmap
 
 from ..io.colmap_arrays import model_problem
-from ..io.images import replace_folder
+from ..io.files import replace_folder
 
 COLMAP_PEAK_THRESHOLD = 0.02 / 3  # COLMAP's SIFT default, 0.00667
 CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "OPENCV_FISHEYE",

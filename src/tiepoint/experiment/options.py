@@ -1,0 +1,159 @@
+"""What an experiment is asked to do: its options, its errors, and the
+variants it reconstructs (:func:`plan_variants`): the original, each
+enhancement, the threshold sweep whose best member is the control, the
+reference set, or an explicit list of candidates (``compare --auto``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from ..geo.georeference import MODES as GCP_MODES
+from ..methods import METHODS, resolve
+from ..sfm import reconstruct as R
+from ..sfm.dense import DenseOptions
+
+DEFAULT_SWEEP = (0.004, 0.002, 0.001)
+
+
+class ExperimentError(Exception):
+    """An experiment that cannot run as asked (bad inputs or options)."""
+
+
+#: what a run says where one of its processes was killed (by hand, or by the kernel for memory)
+PROCESS_DIED = ("a process running the variants died (killed by a signal, or by the system for memory); the "
+                "stages it finished are kept: run the same command again to resume")
+
+
+class WorkFailed(ExperimentError):
+    """An experiment that ran and failed (a stage's work, not its inputs)."""
+
+
+@dataclass
+class ExperimentOptions:
+    methods: list[str] = field(default_factory=lambda: ["clahe", "proposed"])
+    pipelines: dict[str, str] = field(default_factory=dict)
+    thresholds: list[float] = field(default_factory=lambda: list(DEFAULT_SWEEP))
+    reference_images: Path | None = None
+    reference_model: Path | None = None
+    repeats: int = 1
+    colours: str = "original"
+    jpeg_quality: int = 95
+    jobs: int = 0  # variants reconstructed at once, each in its own process (0: one per core)
+    gcp: Path | None = None  # OpenDroneMap gcp_list.txt: georeference every variant, measure check points
+    check: list[str] | None = None  # explicit check point names
+    check_auto: str = "corners"  # or "spread"
+    geo_max_error: float | None = None  # robust fit threshold in the file's units (metres for GPS)
+    gcp_mode: str = "bundle"  # control in the bundle adjustment, or "similarity": one similarity fit
+    gcp_std_xy: float = 0.01  # prior standard deviations of the surveyed coordinates (bundle mode)
+    gcp_std_z: float = 0.1
+    crs: str | None = None  # GPS georeferencing: the frame (default: the images' UTM zone)
+    sfm: R.SfmOptions = field(default_factory=R.SfmOptions)
+    dense: DenseOptions | None = None  # a dense cloud and mesh of each variant's first model
+    # explicit variants instead of methods/pipelines/thresholds: [{"name", "pipeline", "peak_threshold", "detector"}]
+    candidates: list[dict[str, Any]] | None = None
+    names: list[str] | None = None  # reconstruct only these images of the folder (relative names)
+    pairs: Path | None = None  # match exactly the image pairs of this file (COLMAP's match-list format)
+    quality: bool = True  # the image quality metrics of every variant
+    scheduler: str | None = None  # a Dask scheduler address: stages as tasks on its cluster (same results)
+    georeference: bool = True  # to the control points, or else to the images' EXIF GPS where they have it
+
+    @classmethod
+    def fromdict(cls, d: dict[str, Any]) -> "ExperimentOptions":
+        """The inverse of :meth:`todict` (an ``experiment.json``'s options)."""
+        d = dict(d)
+        d["sfm"] = R.SfmOptions(**d["sfm"])
+        if d.get("dense"):
+            d["dense"] = DenseOptions(**d["dense"])
+        for k in ("reference_images", "reference_model", "gcp", "pairs"):
+            if d.get(k):
+                d[k] = Path(d[k])
+        return cls(**d)
+
+    def __post_init__(self) -> None:
+        if self.repeats < 1:
+            raise ValueError("repeats must be at least 1")
+        if self.check_auto not in ("corners", "spread"):
+            raise ValueError("check_auto must be 'corners' or 'spread'")
+        if self.gcp_mode not in GCP_MODES:
+            raise ValueError(f"gcp_mode must be one of {', '.join(GCP_MODES)}")
+        if not (self.gcp_std_xy > 0 and self.gcp_std_z > 0):
+            raise ValueError("the control standard deviations must be positive")
+        if self.colours not in ("original", "enhanced"):
+            raise ValueError("colours must be 'original' or 'enhanced'")
+        for m in self.methods:
+            if m not in METHODS:
+                raise ValueError(f"unknown method {m!r} (known: {', '.join(METHODS)}); "
+                                 "give a pipeline as NAME=PIPELINE instead")
+        for name, text in self.pipelines.items():
+            resolve(text)  # parse now: a typo fails before hours of work
+            if name in METHODS or name in ("original", "reference") or name.startswith("sift-"):
+                raise ValueError(f"pipeline name {name!r} is taken")
+        if self.candidates is not None:
+            names = [c["name"] for c in self.candidates]
+            if len(set(names)) != len(names) or not names or names[0] != "original":
+                raise ValueError("candidates must have distinct names, the first being 'original'")
+            for c in self.candidates:
+                if c.get("pipeline"):
+                    resolve(c["pipeline"])
+                detector_options(c.get("detector"))
+
+    def todict(self) -> dict[str, Any]:
+        d = asdict(replace(self, scheduler=None))  # where it runs is not what it computes
+        d.pop("scheduler")
+        d["sfm"] = self.sfm.todict()
+        d["dense"] = self.dense.todict() if self.dense else None
+        return d
+
+
+@dataclass
+class VariantSpec:
+    name: str
+    kind: str  # original | enhanced | sweep | reference
+    source: Path
+    pipeline: str = ""
+    peak_threshold: float = R.COLMAP_PEAK_THRESHOLD
+    #: the detector's own options (:data:`SfmOptions.DETECTOR <tiepoint.sfm.reconstruct.SfmOptions>`) where the
+    #: variant sets them; empty: the run's
+    detector: dict[str, Any] = field(default_factory=dict)
+
+
+def detector_options(d: Any) -> dict[str, Any]:
+    """A candidate's ``detector`` checked: a JSON object of the options
+    :data:`~tiepoint.sfm.reconstruct.SfmOptions.DETECTOR` names, each valid."""
+    if d is None:
+        return {}
+    if not isinstance(d, dict) or not set(d) <= set(R.SfmOptions.DETECTOR):
+        raise ValueError(f"a candidate's detector must be an object of {', '.join(R.SfmOptions.DETECTOR)}, "
+                         f"not {d!r}")
+    R.SfmOptions(**d)  # each value checked as the options check it
+    if "max_image_size" in d and not (type(d["max_image_size"]) is int and d["max_image_size"] >= 1):
+        raise ValueError(f"a candidate's max_image_size must be a whole number of pixels, not {d['max_image_size']!r}")
+    return dict(sorted(d.items()))
+
+
+def plan_variants(images: Path, opts: ExperimentOptions) -> list[VariantSpec]:
+    base = opts.sfm.peak_threshold
+    if opts.candidates is not None:
+        out = []
+        for c in opts.candidates:
+            t = float(c.get("peak_threshold", base))
+            pipe = str(resolve(c["pipeline"])) if c.get("pipeline") else ""
+            det = detector_options(c.get("detector"))
+            kind = "enhanced" if pipe else ("original" if t == base and not det and not out else "sweep")
+            out.append(VariantSpec(c["name"], kind, images, pipe, t, det))
+        if opts.reference_images:
+            out.append(VariantSpec("reference", "reference", Path(opts.reference_images), peak_threshold=base))
+        return out
+    out = [VariantSpec("original", "original", images, peak_threshold=base)]
+    for m in opts.methods:
+        out.append(VariantSpec(m, "enhanced", images, str(resolve(m)), base))
+    for name, text in opts.pipelines.items():
+        out.append(VariantSpec(name, "enhanced", images, str(resolve(text)), base))
+    for t in opts.thresholds:
+        out.append(VariantSpec(f"sift-{t:g}", "sweep", images, peak_threshold=float(t)))
+    if opts.reference_images:
+        out.append(VariantSpec("reference", "reference", Path(opts.reference_images), peak_threshold=base))
+    return out
