@@ -22,7 +22,7 @@ from pathlib import Path
 from tiepoint.experiment.compare import Experiment
 from tiepoint.experiment.options import ExperimentOptions  # tiepoint first: zlib before pycolmap
 from tiepoint.cli import add_camera_model
-from tiepoint.experiment.synthetic import SurveySpec, make_survey, open_survey, survey_problem
+from tiepoint.survey.render import SurveySpec, make_survey, open_survey, survey_problem
 from tiepoint.sfm.reconstruct import SfmOptions
 
 import pycolmap  # noqa: E402

@@ -22,7 +22,7 @@ import tempfile
 
 CHILD = r"""
 import json, resource, sys, time
-from tiepoint.experiment.synthetic import SurveySpec, make_survey, terrain_kind
+from tiepoint.survey.render import SurveySpec, make_survey, terrain_kind
 n, terrain, jobs, out = int(sys.argv[1]), sys.argv[2], int(sys.argv[3]), sys.argv[4]
 spec = SurveySpec.for_images(n, terrain=terrain, crs="EPSG:32632", gps_noise_m=2.0)
 t = time.perf_counter()

@@ -38,7 +38,7 @@ def natural(rng):
 @pytest.fixture(scope="session")
 def survey(tmp_path_factory):
     """The built-in synthetic survey, 4 x 3 images (rendered once per session)."""
-    from tiepoint.experiment.synthetic import SurveySpec, make_survey
+    from tiepoint.survey.render import SurveySpec, make_survey
 
     return make_survey(tmp_path_factory.mktemp("survey"), SurveySpec(cols=4, rows=3, seed=7))
 

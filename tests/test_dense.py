@@ -12,7 +12,7 @@ import pycolmap
 import pytest
 
 from tiepoint import stereo
-from tiepoint.experiment.synthetic import surface_coverage, surface_distance
+from tiepoint.survey.render import surface_coverage, surface_distance
 from tiepoint.io.colmap_arrays import load_points, ply_counts, read_colmap_array, write_colmap_array
 from tiepoint.sfm.dense import DenseOptions, dense_reconstruct, select_sources
 

@@ -400,8 +400,8 @@ def test_cli_georeference_rerun_leaves_only_its_own_results(tmp_path, model_dir,
     # model, and a file of the user's
     for name in ("dsm.tif", "orthophoto.tif", "georeference.json"):
         (out / name).write_text("an earlier run's")
-    (out / ".tiepoint-georeference.json").write_text(json.dumps(["dsm.tif", "georeference.json", "model",
-                                                                "orthophoto.tif"]))
+    (out / ".tiepoint-georeference.json").write_text(json.dumps(["accuracy.json", "dsm.tif", "georeference.json",
+                                                                "model", "orthophoto.tif"]))
     (out / ".tiepoint-model-k1ll3d").mkdir()
     (out / ".tiepoint-model-k1ll3d" / "cameras.bin").write_bytes(b"\x01")
     (out / ".tiepoint-k1ll3d.part").write_text('{"rmse')  # a record cut by a kill (found by killing it at 3.8 s)

@@ -351,7 +351,7 @@ def test_a_gps_tagged_survey_without_control_gives_dsm_and_orthophoto_in_its_utm
 
     from tiepoint.experiment.compare import Experiment
     from tiepoint.experiment.options import ExperimentOptions
-    from tiepoint.experiment.synthetic import surface_distance
+    from tiepoint.survey.render import surface_distance
 
     images = tmp_path / "images"
     images.mkdir()

@@ -14,7 +14,7 @@ import pyproj
 import pytest
 
 from tiepoint.cli import main
-from tiepoint.experiment.synthetic import (DRONE_LENS, ProceduralTerrain, SurveySpec, _dms, camera_rays, gps_fixes,
+from tiepoint.survey.render import (DRONE_LENS, ProceduralTerrain, SurveySpec, _dms, camera_rays, gps_fixes,
                                            make_survey, open_survey, surface_distance, survey_problem, terrain_kind)
 from tiepoint.geo.gcp import parse_gcp
 from tiepoint.sfm import reconstruct as R

@@ -35,20 +35,24 @@ import json
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import TYPE_CHECKING, Any, Callable, Iterable
 
 import numpy as np
 
 from . import __version__
-from .io.files import (NOT_A_FILE, file_identity, open_regular, remove_stale_parts, sha256_file, write_atomic,
-                       write_part)
+from .io.files import NOT_A_FILE, HashCache, open_regular, remove_stale_parts, write_atomic, write_part
 from .io.images import (DEFAULT_MAX_PIXELS, FORMAT_SUFFIXES, ImageError, encode_like, list_images, metadata_blocks,
                         output_name, read_image, scan_images, tiff_ifd0)
-from .runtime import FolderInUse, FolderLock, die_with_starter
+from .methods.registry import Range
+from .options import option
+from .runtime import FolderInUse, FolderLock, pool_size, process_pool, scheduler_address
 from .text import printable
+
+if TYPE_CHECKING:
+    from .degrade import DegradationCall
 
 STATE_DIR = ".tiepoint"
 
@@ -56,16 +60,6 @@ STATE_DIR = ".tiepoint"
 class BatchError(Exception):
     """A batch that cannot start (bad options or paths, refused or busy
     destination) or cannot record what it did; one line."""
-
-
-@dataclass
-class BatchResult:
-    done: list[Path] = field(default_factory=list)
-    failed: list[tuple[Path, str]] = field(default_factory=list)
-
-    @property
-    def ok(self) -> bool:
-        return not self.failed
 
 
 def plan(src: Path, dst: Path, not_read: list[str] | None = None,
@@ -142,24 +136,6 @@ def _refuse_links_into_inputs(src: Path, pairs: list[tuple[Path, Path]], state: 
             raise ValueError(f"{printable(out)}: refusing to write inside the input folder {printable(src)}{via}")
 
 
-def map_images(pairs: list[tuple[Path, Path]], func: Callable[[np.ndarray], np.ndarray],
-               jpeg_quality: int = 95, log=None) -> BatchResult:
-    """Apply ``func`` to every image and write it like its original, in this
-    process (no manifest).  A file that fails is reported on one line and the
-    rest go on."""
-    result = BatchResult()
-    for src, dst in pairs:
-        try:
-            image = read_image(src)
-            write_atomic(dst, _encode_checked(image, func(image.pixels), jpeg_quality))
-            result.done.append(dst)
-        except (ImageError, ValueError, OSError) as e:
-            msg = _reason(src, e)
-            result.failed.append((src, msg))
-            print(f"error: {msg}", file=log or sys.stderr)
-    return result
-
-
 def same_names(a: Path, b: Path) -> list[tuple[Path, Path]]:
     """Pairs of files with the same relative path in folders ``a`` and ``b``
     (or the two files themselves)."""
@@ -188,6 +164,23 @@ def _encode_checked(image, pixels: np.ndarray, quality: int) -> bytes:
 
 
 # --------------------------------------------------------------- one file
+
+
+@dataclass
+class BatchOptions:
+    """How a folder run goes (the keywords of :func:`run_batch` a user sets)."""
+
+    quality: int = option(95, "JPEG quality, 1-100", valid=Range(1, 100))
+    jobs: int = option(0, "local processes, 0: one per core", valid=Range(0), short="-j")
+    scheduler: str | None = option(None, "run on a Dask distributed cluster (tcp://host:8786); needs a shared file "
+                                   "system", parse=scheduler_address, metavar="ADDRESS")
+    verify: str = option("first", "which outputs get COLMAP's camera check (what COLMAP infers must equal the "
+                         "original's): the first of each camera, all, or none; metadata segments are compared byte "
+                         "for byte on every output", choices=("first", "all", "none"))
+    max_pixels: int = option(DEFAULT_MAX_PIXELS, "refuse larger images", valid=Range(1))
+    progress: bool | None = option(None, "progress bar (default: only on a terminal)", kind=bool)
+    overwrite: bool = option(False, "replace files in the output folder that Tiepoint did not write (without it "
+                             "such a file is never replaced: the run is refused, naming it)")
 
 
 @dataclass
@@ -241,14 +234,30 @@ def _raw_camera(image, seen: dict[str, Any]) -> dict[str, Any]:
     return want
 
 
-def process_file(task: Task, pipeline: str, quality: int, max_pixels: int) -> Outcome:
+def transform(pipeline: "str | DegradationCall", pixels: np.ndarray, name: str) -> np.ndarray:
+    """What a batch does to one image: a canonical pipeline string, run
+    (:func:`tiepoint.methods.run`), or a degradation
+    (:class:`tiepoint.degrade.DegradationCall`), seeded from the file's ``name``."""
+    from .methods import resolve, run
+
+    if isinstance(pipeline, str):
+        return run(pixels, resolve(pipeline))
+    return pipeline(pixels, name=name)
+
+
+def describe(pipeline: "str | DegradationCall") -> Any:
+    """What a batch does, as its manifest records it (the options its outputs depend on)."""
+    if isinstance(pipeline, str):
+        return pipeline
+    return {"degrade": pipeline.degradation.name, "values": pipeline.values, "seed": pipeline.seed}
+
+
+def process_file(task: Task, pipeline: "str | DegradationCall", quality: int, max_pixels: int) -> Outcome:
     """Enhance one file: read, run the pipeline, encode like the original,
     check, and write it whole beside its output under a temporary name
     (``part``), which the run records and renames (:func:`_commit`).  Runs
     in a worker (process or Dask)."""
     import cv2
-
-    from .methods import resolve, run
 
     cv2.setNumThreads(1)
     t = time.perf_counter()
@@ -256,7 +265,7 @@ def process_file(task: Task, pipeline: str, quality: int, max_pixels: int) -> Ou
     part = None
     try:
         image = read_image(src, max_pixels=max_pixels)
-        data = _encode_checked(image, run(image.pixels, resolve(pipeline)), quality)
+        data = _encode_checked(image, transform(pipeline, image.pixels, src.name), quality)
         part = write_part(task.dst, data)
         if task.verify_colmap:
             b = colmap_camera(part)
@@ -286,14 +295,6 @@ def _drop(part: Path | str | None) -> None:
 # --------------------------------------------------------------- manifest
 
 
-def _stat(path: Path) -> list[int] | None:
-    """The file's identity (:func:`file_identity`), or None where it is gone."""
-    try:
-        return file_identity(path.stat())
-    except OSError:
-        return None
-
-
 def _state_text(path: Path) -> str:
     """A state file's text; OSError for anything but a regular file (a
     device or a pipe put in its place would never end)."""
@@ -304,20 +305,21 @@ def _state_text(path: Path) -> str:
 
 class Manifest:
     """``OUTPUT/.tiepoint/manifest.json`` (per file: options, input and
-    output hashes; deterministic), a journal appended as files finish, and a
-    cache of file sizes and times that makes the up-to-date check cheap.
-    Nothing is written when nothing changed (a folder of up-to-date outputs
-    may be read-only)."""
+    output hashes, and every content Tiepoint wrote there; deterministic), a
+    journal appended as files finish, and the digests of the inputs and
+    outputs by their identity (:class:`~tiepoint.io.files.HashCache`, in
+    ``stat-cache.json``), which makes the up-to-date check cheap.  Nothing is
+    written when nothing changed (a folder of up-to-date outputs may be
+    read-only)."""
 
     def __init__(self, root: Path):
         self.dir = Path(root) / STATE_DIR
         self.entries: dict[str, dict[str, str]] = {}
-        self.stats: dict[str, list] = {}
         #: per output, the content (SHA-256) of every file Tiepoint wrote there and may find there still: the
         #: proof that a file in the way is its own (:meth:`owns`), kept when an entry is forgotten
         self.written: dict[str, set[str]] = {}
+        self.hashes = HashCache(self.dir / "stat-cache.json")
         self._changed = False
-        self._stats_changed = False
         self._load()
         self._journal = None
 
@@ -341,10 +343,6 @@ class Manifest:
             if isinstance(entry, dict) and isinstance(entry.get("output_sha256"), str):
                 self.written.setdefault(rel, set()).add(entry["output_sha256"])
         try:
-            self.stats = json.loads(_state_text(self.dir / "stat-cache.json"))
-        except (OSError, ValueError):
-            self.stats = {}
-        try:
             lines = _state_text(self.dir / "journal.jsonl").splitlines()
         except (OSError, ValueError):
             lines = []
@@ -356,41 +354,31 @@ class Manifest:
                     self.written.setdefault(rel, set()).add(str(rec["pending"]))
                 else:
                     self.entries[rel] = rec["entry"]
-                    self.stats[rel] = rec["stat"]
                     self.written.setdefault(rel, set()).add(str(rec["entry"]["output_sha256"]))
             except (ValueError, KeyError, TypeError):
                 continue  # a line cut by a kill, or not ours
             self._changed = True  # folded into the manifest on close
 
+    def _digest(self, path: Path) -> str | None:
+        try:
+            return self.hashes.digest(path)[1]
+        except OSError:
+            return None
+
     def up_to_date(self, rel: str, src: Path, dst: Path, options: str) -> bool:
         entry = self.entries.get(rel)
-        if not entry or entry.get("options") != options:
+        if not isinstance(entry, dict) or entry.get("options") != options or os.path.islink(dst):
             return False
-        now = [_stat(src), _stat(dst)]
-        if now[1] is None or now[0] is None:
-            return False
-        if self.stats.get(rel) == now:
-            return True
-        if sha256_file(src) == entry["input_sha256"] and sha256_file(dst) == entry["output_sha256"]:
-            self.stats[rel] = now
-            self._stats_changed = True  # the same files, touched (copied again, their mode changed)
-            return True
-        return False
+        return self._digest(dst) == entry.get("output_sha256") and self._digest(src) == entry.get("input_sha256")
 
     def owns(self, rel: str, dst: Path) -> bool:
         """Whether the file at ``dst`` (output ``rel``) is one Tiepoint wrote
-        there: a regular file, not a link, whose identity is the one
-        recorded or whose content is one recorded in :attr:`written`."""
+        there: a regular file, not a link, whose content is one recorded in
+        :attr:`written`."""
         known = self.written.get(rel)
         if not known or os.path.islink(dst) or not dst.is_file():
             return False
-        recorded = self.stats.get(rel)
-        if isinstance(recorded, list) and len(recorded) == 2 and recorded[1] == _stat(dst):
-            return True
-        try:
-            return sha256_file(dst) in known
-        except OSError:
-            return False
+        return self._digest(dst) in known
 
     def pending(self, rel: str, output_sha256: str) -> None:
         """Say in the journal, before an output is renamed into place, that
@@ -406,12 +394,15 @@ class Manifest:
         disk say, is given up: the manifest written on close still holds
         the file)."""
         entry = {"options": options, "input_sha256": outcome.input_sha256, "output_sha256": outcome.output_sha256}
-        now = [_stat(src), _stat(dst)]
+        for path, digest in ((src, outcome.input_sha256), (dst, outcome.output_sha256)):
+            try:
+                self.hashes.learn(path, os.stat(path), digest)
+            except OSError:
+                pass
         self.entries[rel] = entry
-        self.stats[rel] = now
         self.written[rel] = {outcome.output_sha256}
         self._changed = True
-        self._append({"rel": rel, "entry": entry, "stat": now})
+        self._append({"rel": rel, "entry": entry})
 
     def _append(self, rec: dict[str, Any]) -> None:
         if self._journal is False:
@@ -427,9 +418,7 @@ class Manifest:
             self._journal = False
 
     def forget(self, rel: str) -> None:
-        had = self.entries.pop(rel, None) is not None
-        had |= self.stats.pop(rel, None) is not None
-        self._changed |= had
+        self._changed |= self.entries.pop(rel, None) is not None
 
     def _close_journal(self) -> None:
         if self._journal:
@@ -440,27 +429,22 @@ class Manifest:
         self._journal = None
 
     def close(self) -> None:
-        """Write the manifest and the stat cache (atomically) if anything
-        changed, and drop the journal.  OSError if they cannot be written."""
+        """Write the manifest (atomically) if anything changed, and drop the
+        journal; save the digests learnt (where they cannot be saved, the
+        next run reads the files again).  OSError if the manifest cannot be
+        written."""
         self._close_journal()
-        if not self._changed:
-            if self._stats_changed:  # only the cache: where it cannot be written, the next run hashes again
-                try:
-                    write_atomic(self.dir / "stat-cache.json", json.dumps(self.stats, sort_keys=True).encode())
-                except OSError:
-                    pass
-                self._stats_changed = False
-            return
-        self.dir.mkdir(parents=True, exist_ok=True)
-        doc = {"tiepoint": __version__, "files": {k: self.entries[k] for k in sorted(self.entries)},
-               "written": {k: sorted(self.written[k]) for k in sorted(self.written) if self.written[k]}}
-        write_atomic(self.path, (json.dumps(doc, indent=1, sort_keys=True) + "\n").encode())
-        write_atomic(self.dir / "stat-cache.json", json.dumps(self.stats, sort_keys=True).encode())
-        self._changed = self._stats_changed = False
-        try:
-            (self.dir / "journal.jsonl").unlink()
-        except FileNotFoundError:
-            pass
+        if self._changed:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            doc = {"tiepoint": __version__, "files": {k: self.entries[k] for k in sorted(self.entries)},
+                   "written": {k: sorted(self.written[k]) for k in sorted(self.written) if self.written[k]}}
+            write_atomic(self.path, (json.dumps(doc, indent=1, sort_keys=True) + "\n").encode())
+            self._changed = False
+            try:
+                (self.dir / "journal.jsonl").unlink()
+            except FileNotFoundError:
+                pass
+        self.hashes.save()
 
 
 # ------------------------------------------------------------------ batch
@@ -520,7 +504,7 @@ def preflight(src: str | Path, dst: str | Path, overwrite: bool = False) -> None
                    manifest.path)
 
 
-def run_batch(src: str | Path, dst: str | Path, pipeline: str, quality: int = 95, jobs: int = 0,
+def run_batch(src: str | Path, dst: str | Path, pipeline: "str | DegradationCall", quality: int = 95, jobs: int = 0,
               scheduler: str | None = None, verify: str = "first", max_pixels: int = DEFAULT_MAX_PIXELS,
               progress: bool | None = None, log=None, only: list[str] | None = None, overwrite: bool = False,
               inside: Path | None = None) -> BatchSummary:
@@ -530,7 +514,8 @@ def run_batch(src: str | Path, dst: str | Path, pipeline: str, quality: int = 95
     folder of the run this batch is part of (an experiment's workspace,
     whose lock that run holds: :class:`~tiepoint.runtime.FolderLock`).
 
-    ``pipeline`` is a canonical pipeline string; ``jobs`` local processes
+    ``pipeline`` is a canonical pipeline string, or a degradation
+    (``tiepoint degrade``: :func:`transform`); ``jobs`` local processes
     (0: one per core, 1: this process); ``scheduler`` a Dask scheduler
     address (``tcp://host:8786``) or a ``distributed.Client``; ``verify``
     says which outputs get COLMAP's camera check ("first" of each camera,
@@ -551,7 +536,8 @@ def run_batch(src: str | Path, dst: str | Path, pipeline: str, quality: int = 95
     except (ValueError, FileNotFoundError) as e:
         raise BatchError(str(e)) from None
     root = dst if src.is_dir() else pairs[0][1].parent
-    summary = BatchSummary(total=len(pairs), pipeline=pipeline, not_read=len(not_read), not_read_files=not_read)
+    summary = BatchSummary(total=len(pairs), pipeline=json.dumps(describe(pipeline)) if not isinstance(pipeline, str)
+                           else pipeline, not_read=len(not_read), not_read_files=not_read)
     lock = _lock(root, inside)
     for line in not_read:
         print(f"skipped: {line}", file=log)
@@ -599,7 +585,8 @@ def refuse_foreign(found: list[Path], where: Path, option: str = "--overwrite") 
 def _run(root: Path, pairs, pipeline, quality, jobs, scheduler, verify, max_pixels, progress, log,
          summary: BatchSummary, overwrite: bool = False) -> None:
     t0 = time.perf_counter()
-    options = json.dumps({"pipeline": pipeline, "quality": quality, "tiepoint": __version__}, sort_keys=True)
+    options = json.dumps({"pipeline": describe(pipeline), "quality": quality, "tiepoint": __version__},
+                         sort_keys=True)
     manifest = Manifest(root)
     if not overwrite:
         refuse_foreign(_in_the_way(manifest, root, pairs, options), manifest.path)
@@ -669,26 +656,9 @@ def _close(manifest: Manifest) -> str | None:
     return None
 
 
-def _worker_context():
-    """A fork server that has imported Tiepoint (workers start warm and
-    share no OpenCV or Numba threads with the parent); spawn where the
-    platform has no fork server."""
-    import multiprocessing
-
-    try:
-        ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(["tiepoint.batch", "tiepoint.methods", "tiepoint.kernels", "cv2"])
-        return ctx
-    except ValueError:
-        return multiprocessing.get_context("spawn")
-
-
 def _warm_worker() -> None:
-    """Die with the run (a killed run leaves no workers behind), and compile
-    (or load from the cache) the kernels before the first file."""
+    """Compile (or load from the cache) the kernels before the first file."""
     from .methods import enhance
-
-    die_with_starter()
 
     enhance(np.zeros((8, 8, 3), np.uint8), "proposed")
 
@@ -724,16 +694,54 @@ def _execute(tasks: list[Task], pipeline: str, quality: int, max_pixels: int, jo
             if client is not scheduler:
                 client.close()
         return
-    jobs = jobs or os.cpu_count() or 1
-    jobs = min(jobs, len(tasks))
+    jobs = pool_size(jobs, len(tasks))
     if jobs == 1:
         summary.executor = "1 process"
         for t in tasks:
             yield process_file(t, pipeline, quality, max_pixels)
         return
     summary.executor = f"{jobs} processes"
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=_worker_context(),
-                             initializer=_warm_worker) as pool:
+    # a fork server that has imported Tiepoint: workers start warm and share no OpenCV or Numba threads
+    with process_pool(jobs, initializer=_warm_worker, context="forkserver",
+                      preload=("tiepoint.batch", "tiepoint.methods", "tiepoint.kernels", "cv2")) as pool:
         futures = [pool.submit(process_file, t, pipeline, quality, max_pixels) for t in tasks]
         for fut in as_completed(futures):
             yield fut.result()
+
+
+def unpaired(a: Path, b: Path) -> list[tuple[Path, Path]]:
+    """Images in either folder with no file of the same relative name in
+    the other: ``(image, the other folder)``."""
+    return ([(p, b) for p in list_images(a) if not (b / p.relative_to(a)).exists()]
+            + [(p, a) for p in list_images(b) if not (a / p.relative_to(b)).exists()])
+
+
+class MetricsError(ValueError):
+    """Inputs ``tiepoint metrics`` cannot pair (a missing file, a file and a folder); one line."""
+
+
+def measure_files(a: Path, b: Path | None = None, edges: bool = True) -> tuple[list[tuple[str, dict]], list[str], int]:
+    """``tiepoint metrics``: the metrics of an image or of every image of a
+    folder (:func:`tiepoint.metrics.metrics`), against ``b`` (an enhanced
+    image, or a folder paired by relative name) where given.  Returns the
+    results by name, one line per problem (a file that cannot be read, an
+    image without a partner) and how many images had no partner."""
+    from .metrics import metrics
+
+    for path in (a, b):
+        if path is not None and not path.exists():
+            raise MetricsError(f"{path}: no such file or folder")
+    if b is not None and a.is_dir() != b.is_dir():
+        raise MetricsError(f"{a}, {b}: give two images or two folders")
+    lonely = unpaired(a, b) if b is not None and a.is_dir() else []
+    problems = [f"{path}: no image of the same name in {other}" for path, other in lonely]
+    pairs = (same_names(a, b) if b else [(p, None) for p in list_images(a)]) if a.is_dir() else [(a, b)]
+    results = []
+    for pa, pb in pairs:
+        try:
+            m = metrics(read_image(pa).pixels, read_image(pb).pixels if pb is not None else None, edges=edges)
+        except (ImageError, ValueError) as e:
+            problems.append(str(e))
+            continue
+        results.append((str(pa.relative_to(a)) if a.is_dir() else pa.name, m))
+    return results, problems, len(lonely)

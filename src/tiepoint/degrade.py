@@ -228,3 +228,14 @@ def resolve_degradation(kind: str, params: dict[str, Any] | None = None, seed: i
         except ValueError as e:
             raise ValueError(f"{kind}: {e}") from None
     return DegradationCall(d, values, int(seed))
+
+
+def describe() -> str:
+    """The kinds of ``tiepoint degrade`` and their parameters, from the registry."""
+    lines = ["kinds and parameters (--param KEY=VALUE):"]
+    for d in DEGRADATIONS.values():
+        lines.append(f"  {d.name:<10} {d.summary}" + (" (seeded per file)" if d.seeded else ""))
+        for prm in d.params:
+            rule = f"; {prm.valid}" if prm.valid else ""
+            lines.append(f"  {'':<10}   {prm.name}={prm.default:g}  {prm.help}{rule}")
+    return "\n".join(lines) + "\n\n"

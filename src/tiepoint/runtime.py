@@ -298,8 +298,8 @@ def pool_size(jobs: int, work: int, per_worker: int = 0) -> int:
     return max(1, n)
 
 
-def _start_worker(parent: int, level: int | None, initializer, initargs: tuple) -> None:
-    die_with_parent(parent)
+def _start_worker(level: int | None, initializer, initargs: tuple) -> None:
+    die_with_starter()
     if level is not None:
         import pycolmap
 
@@ -325,7 +325,7 @@ def process_pool(workers: int, initializer=None, initargs: tuple = (), colmap_lo
     except ValueError:
         ctx = multiprocessing.get_context("spawn")
     return ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_start_worker,
-                               initargs=(os.getpid(), colmap_log, initializer, initargs))
+                               initargs=(colmap_log, initializer, initargs))
 
 
 class SchedulerError(ValueError):

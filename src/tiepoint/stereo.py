@@ -41,21 +41,26 @@ import cv2
 import numba as nb
 import numpy as np
 
+from .methods.registry import Range
+from .options import option
+
 
 @dataclass
 class StereoOptions:
     """Parameters of :func:`depth_map`; names follow COLMAP's PatchMatch
     options where the meaning is the same."""
 
-    window_radius: int = 4  # NCC window (2 r + 1) squared
+    window_radius: int = option(4, "NCC window radius", valid=Range(1, 32))  # NCC window (2 r + 1) squared
     coarse_size: int = 320  # longer side of the coarsest level
     step_px: float = 1.0  # largest image motion between neighbouring sweep planes
     min_planes: int = 24
     max_planes: int = 192
     refine_steps: int = 9  # hypotheses per pixel at each finer level
-    filter_min_ncc: float = 0.5  # keep a pixel only if its NCC reaches this
+    #: keep a pixel only if its NCC reaches this
+    filter_min_ncc: float = option(0.5, "reject depths matched with a lower NCC", flag="--min-ncc", valid=Range(-1, 1))
     min_texture: float = 0.004  # and its window's grey standard deviation this
-    filter_min_num_consistent: int = 1  # other depth maps that must agree
+    filter_min_num_consistent: int = option(1, "other depth maps that must agree with a depth", flag="--min-consistent",
+                                            valid=Range(0, 64))
     consistency_max_reproj: float = 1.0  # px, forward-backward
     consistency_max_depth: float = 0.01  # relative
 

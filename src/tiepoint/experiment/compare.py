@@ -431,3 +431,17 @@ def check_cameras(results: list[dict[str, Any]]) -> None:
             if k != key:
                 raise ExperimentError(f"variant {r['name']}: COLMAP inferred cameras {k} from its images, "
                                       f"but {key} from the originals (metadata lost?)")
+
+
+def densify(workspace: Path, dense: Any, mapper: str | None = None, one_variant_at_a_time: bool = False,
+            command: str = "") -> dict[str, Any]:
+    """``tiepoint dense WORKSPACE``: the experiment a workspace holds again,
+    with the dense stage (``dense``, DenseOptions), its sparse stages reused
+    (with ``mapper``, mapped again with it first); with
+    ``one_variant_at_a_time`` the dense stage's processes work on one
+    variant's images at once."""
+    changes = {"dense": dense, **({"jobs": 1} if one_variant_at_a_time else {})}
+    exp, before = Experiment.reopen(workspace, **changes)
+    if mapper:  # another mapper: the sparse models are made again with it, then densified
+        exp.opts = replace(exp.opts, sfm=replace(exp.opts.sfm, mapper=mapper))
+    return exp.run(command=before + " ; " + command)

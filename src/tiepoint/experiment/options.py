@@ -12,6 +12,8 @@ from typing import Any
 
 from ..geo.georeference import MODES as GCP_MODES
 from ..methods import METHODS, resolve
+from ..methods.registry import Range
+from ..options import option
 from ..sfm import reconstruct as R
 from ..sfm.dense import DenseOptions
 
@@ -38,8 +40,9 @@ class ExperimentOptions:
     thresholds: list[float] = field(default_factory=lambda: list(DEFAULT_SWEEP))
     reference_images: Path | None = None
     reference_model: Path | None = None
-    repeats: int = 1
-    colours: str = "original"
+    repeats: int = option(1, "mapping runs per variant with seeds seed..seed+N-1", valid=Range(1, 1000))
+    colours: str = option("original", "point colours of enhanced variants: from the original images or the enhanced "
+                          "ones", choices=("original", "enhanced"))
     jpeg_quality: int = 95
     jobs: int = 0  # variants reconstructed at once, each in its own process (0: one per core)
     gcp: Path | None = None  # OpenDroneMap gcp_list.txt: georeference every variant, measure check points

@@ -411,3 +411,28 @@ def tune_markdown(tuned: dict[str, Any], check: dict[str, Any] | None = None) ->
     if check:
         lines += ["", tune_verdict(check), ""]
     return lines
+
+
+#: how each detector option of a candidate is said, with COLMAP's own name for it
+DETECTOR_WORDS = {"first_octave": "first octave {} (COLMAP's sift first_octave)",
+                  "dsp": "DSP-SIFT (COLMAP's sift domain_size_pooling)",
+                  "max_image_size": "images read at up to {} px (COLMAP's max_image_size)"}
+
+
+def detector_text(detector: dict[str, Any]) -> str:
+    """A candidate's detector options in words ("" for the run's own)."""
+    said = []
+    for k, v in sorted((detector or {}).items()):
+        if k == "dsp" and not v:
+            continue
+        said.append(DETECTOR_WORDS.get(k, k + " {}").format(v))
+    return ", ".join(said)
+
+
+def tune_choice(choice: dict[str, Any]) -> str:
+    """The tune's choice in one line: what to run, with COLMAP's names for the detector's options."""
+    det = detector_text(choice.get("detector") or {})
+    return (f"choice: {choice['name']}" + (f" ({choice['pipeline']})" if choice["pipeline"] else
+                                           " (the images as they are)")
+            + f"; SIFT peak threshold {choice['peak_threshold']:.5g} (COLMAP's sift peak_threshold; its default is "
+              "0.00667)" + (f"; {det}" if det else ""))

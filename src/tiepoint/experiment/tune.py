@@ -52,6 +52,8 @@ import pycolmap
 
 from .. import __version__
 from ..io.files import fingerprint, write_json
+from ..methods.registry import Range
+from ..options import option
 from ..io.images import long_side
 from ..methods import METHODS, resolve
 from ..runtime import pool_size, process_pool
@@ -493,14 +495,23 @@ def answered(ranked: list[dict[str, Any]], sample: Sample) -> None:
 
 @dataclass
 class TuneOptions:
-    candidates: str = "default"  # or "wide"
+    candidates: str = option("default", "the candidate set: the usual one, or wide (adds a grid of the methods' main "
+                             "parameters)", choices=("default", "wide"))
     methods: list[str] | None = None  # None: every registry method
     pipelines: dict[str, str] = field(default_factory=dict)
-    sample: int = 0  # images in the sample (0: a quarter of the set, 12 to 24)
-    patch: int = 8  # images per patch
-    image_size: int = 0  # longest side (px) of the sample's features; 0: sample_image_size(...)
-    refine: bool = True  # the second round
-    top: int = 2  # places of the ranking besides the original settled exactly (compare --auto: its --top)
+    #: images in the sample (0: a quarter of the set, 12 to 24)
+    sample: int = option(0, "images in the sample, 0: a quarter of the set, 12 to 24", valid=Range(0, 10_000))
+    patch: int = option(8, "images per patch of overlapping images in the sample", valid=Range(3, 1000))
+    #: longest side (px) of the sample's features; 0: sample_image_size(...)
+    image_size: int = option(0, "longest side of the sample's features, 0: half the size the full run reads the "
+                             "images at (the smaller of --max-image-size and their own), at least 256 or that size",
+                             flag="--sample-image-size", metavar="PX", valid=Range(0))
+    refine: bool = option(True, "skip the second round (the best enhancements with a lowered threshold and their "
+                          "parameter neighbours)", off="--no-refine")  # the second round
+    #: places of the ranking besides the original settled exactly (compare --auto: its --top)
+    top: int = option(2, "candidates besides the original whose places are settled exactly (compare --auto: "
+                      "reconstructed in full): the sample is mapped only for the candidates that could change them, "
+                      "the choice or the best lowered threshold", valid=Range(1, 1000))
     jobs: int = 0
     jpeg_quality: int = 95
     sfm: R.SfmOptions = field(default_factory=R.SfmOptions)

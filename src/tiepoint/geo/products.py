@@ -15,11 +15,14 @@ from __future__ import annotations
 import json
 import shutil
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pycolmap
 
 from ..io.files import remove_stale_parts, replace_folder, write_atomic, write_json
+
+if TYPE_CHECKING:
+    from .service import Control, Fitted, GeoOptions
 
 #: what ``georeference`` writes into its output folder besides ``model/``: the rasters (with images) and
 #: the record, written last, so that a folder with a record is complete
@@ -89,3 +92,51 @@ def write_products(out: Path, geo: pycolmap.Reconstruction, record: dict[str, An
     write_atomic(marker, json.dumps(sorted(names)).encode())
     write_json(out / record_name, record)
     return out / record_name
+
+
+def refuse_foreign(out: Path, names: tuple[str, ...]) -> None:
+    """Refuse an output folder that holds, under one of the ``names`` this
+    run writes, something an earlier ``georeference`` did not write (its
+    marker's list): it would be replaced.  ValueError, one line."""
+    ours = written(out)
+    for name in names:
+        if (out / name).exists() or (out / name).is_symlink():
+            if name not in ours:
+                shown = "model/" if name == "model" else name
+                raise ValueError(f"--out {out}: its {shown} was not written by tiepoint georeference; choose another "
+                                 "folder, or remove it")
+
+
+def georeference_folder(model: pycolmap.Reconstruction, control: "Control", out: Path, images: Path | None,
+                        opts: "GeoOptions", seed: int = 0) -> tuple["Fitted", Path]:
+    """``tiepoint georeference``: the model fitted to the control points,
+    or else to the GPS of its images (:func:`tiepoint.geo.service.fit`),
+    written into ``out`` with its DSM and orthophoto (with ``images``) and
+    its record, ``accuracy.json`` or ``georeference.json``
+    (:func:`write_products`).  The caller holds the folder's lock;
+    :class:`~tiepoint.geo.georeference.GeoError` where it cannot be fitted."""
+    from .service import fit
+
+    name = "accuracy.json" if control.gcp is not None else "georeference.json"
+    refuse_foreign(out, ("model", name) + (RASTERS if images else ()))
+    fitted = fit(model, control, control.fixes, opts, seed)
+    record = fitted.accuracy if control.gcp is not None else fitted.record
+    return fitted, write_products(out, fitted.model, record, name, images, fitted.crs_wkt)
+
+
+def summary(fitted: "Fitted", control: "Control", out: Path) -> str:
+    """What ``tiepoint georeference`` says of a fit: the GPS alignment, or
+    the control and check points with their errors."""
+    if control.gcp is None:
+        g = fitted.record
+        lines = [f"{g['method']}: {g['gps_inliers']} of {g['gps_images']} camera positions fit, GPS RMSE "
+                 f"{g['gps_rmse']:.2f} m, frame {g['crs']}"]
+    else:
+        acc = fitted.accuracy
+        lines = [f"{acc['method']}: control: {', '.join(control.control)}; check: {', '.join(control.check) or 'none'}"]
+        lines += [f"  {c['name']}: E_XY {c['e_xy']:.3f}  E_Z {c['e_z']:.3f}" for c in acc["check"]]
+        lines.append(f"check RMSE XY {acc['rmse_xy']:.3f}  Z {acc['rmse_z']:.3f}; control residual RMSE XY "
+                     f"{acc['control_rmse_xy']:.3f}  Z {acc['control_rmse_z']:.3f}")
+        lines += [f"  not triangulated: {u['name']}: {u['reason']}" for u in acc["untriangulated"]]
+        lines += [f"note: {acc['note']}"] if acc.get("note") else []
+    return "\n".join(lines + [f"written: {out}"])

@@ -22,7 +22,9 @@ import pycolmap
 
 from . import gps as G
 from .gcp import GcpFile, parse_gcp, split_targets
-from .georeference import georeference as fit_control
+from ..methods.registry import POSITIVE
+from ..options import option
+from .georeference import MODES, georeference as fit_control
 
 
 @dataclass
@@ -32,11 +34,18 @@ class GeoOptions:
     control's mode (``bundle`` or ``similarity``) and prior standard
     deviations, the GPS frame (``crs``; None: the images' UTM zone)."""
 
-    max_error: float | None = None
-    mode: str = "bundle"
-    std_xy: float = 0.01
-    std_z: float = 0.1
-    crs: str | None = None
+    max_error: float | None = option(None, "robust fit threshold in the file's units, metres for GPS (default: from "
+                                     "the data, by least median of squares, at least 2 %% of the control points' "
+                                     "spread, or 1 m for GPS)", flag="--geo-max-error", dest="geo_max_error",
+                                     kind=float, valid=POSITIVE)
+    mode: str = option("bundle", "bundle: the control points in a bundle adjustment with a prior on their surveyed "
+                       "coordinates (as OpenSfM and OpenDroneMap); similarity: one similarity fit",
+                       flag="--gcp-mode", dest="gcp_mode", choices=MODES)
+    std_xy: float = option(0.01, "bundle mode: standard deviation of the surveyed X and Y, in the file's units",
+                           flag="--gcp-std-xy", dest="gcp_std_xy", valid=POSITIVE)
+    std_z: float = option(0.1, "bundle mode: standard deviation of the surveyed Z, in the file's units",
+                          flag="--gcp-std-z", dest="gcp_std_z", valid=POSITIVE)
+    crs: str | None = option(None, "GPS: the output frame, e.g. EPSG:32615 (default: the images' UTM zone)", kind=str)
 
 
 @dataclass

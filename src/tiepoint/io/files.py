@@ -228,7 +228,9 @@ class HashCache:
         if self.path is None:
             return {}
         try:
-            doc = json.loads(self.path.read_text())
+            fd = open_regular(self.path)  # never a pipe or a device in the cache's place
+            with os.fdopen(fd, "rb") as f:
+                doc = json.loads(f.read())
             files = doc["files"] if doc.get("version") == self.VERSION else {}
             return {k: v for k, v in files.items()
                     if isinstance(v, list) and len(v) == 6 and all(type(x) is int for x in v[:5])

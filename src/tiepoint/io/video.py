@@ -13,12 +13,15 @@ from __future__ import annotations
 
 import math
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from .images import write_atomic
+from ..methods.registry import POSITIVE, Range
+from ..options import option
+from .files import write_atomic
 
 
 class VideoError(Exception):
@@ -46,6 +49,20 @@ def _open(video: Path) -> cv2.VideoCapture:
     if not cap.isOpened():
         raise VideoError(f"{video}: cannot be opened as a video")
     return cap
+
+
+@dataclass
+class FrameOptions:
+    """Which frames of a video ``tiepoint frames`` writes, and how."""
+
+    every: int | None = option(None, "keep every Nth frame (default: every frame)", kind=int, valid=Range(1))
+    fps: float | None = option(None, "keep frames at about this rate", kind=float, valid=POSITIVE)
+    drop_blurred: bool = option(False, "drop frames much less sharp than their neighbours (variance of the "
+                                "Laplacian)")
+    blur_ratio: float = option(0.5, "drop a frame below this fraction of its neighbours' median sharpness",
+                               valid=POSITIVE)
+    quality: int = option(95, "JPEG quality, 1-100", valid=Range(1, 100))
+    prefix: str = option("frame", "file name prefix")
 
 
 def extract_frames(video: str | Path, out_dir: str | Path, every: int | None = None, fps: float | None = None,

@@ -253,3 +253,26 @@ def methods() -> list[dict[str, Any]]:
                     "reference": s.reference,
                     "params": {p.name: p.todict() for p in s.params}})
     return out
+
+
+def describe() -> str:
+    """The registry as ``tiepoint methods`` prints it: the named methods,
+    then the steps with their parameters."""
+    reg = methods()
+    out = ["Named methods (each is a pipeline of the steps below):", ""]
+    for m in reg:
+        if m["kind"] == "method":
+            out += [f"  {m['name']:<10} {m['summary']}", f"  {'':<10} pipeline: {m['pipeline']}",
+                    f"  {'':<10} source: {m['reference']}"]
+            out += [f"  {'':<10} option {k}={o['default']}  ({o['help']}; {', '.join(o['choices'])})"
+                    for k, o in m["options"].items()]
+            out.append("")
+    out += ["Steps (write pipelines as \"step key=value, step ...\"):", ""]
+    for s in reg:
+        if s["kind"] == "step":
+            out.append(f"  {s['name']:<13} {s['summary']} [{s['domain']}]" + (f" - {s['reference']}" if s["reference"]
+                                                                            else ""))
+            for k, p in s["params"].items():
+                extra = f" ({', '.join(p['choices']) or p['valid']})" if p["choices"] or p["valid"] else ""
+                out.append(f"  {'':<15}{k}={p['default']}  {p['help']}{extra}")
+    return "\n".join(out)

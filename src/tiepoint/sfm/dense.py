@@ -23,11 +23,9 @@ reads, as COLMAP's ``geom_consistency`` does.
 from __future__ import annotations
 
 import math
-import multiprocessing
 import os
 import shutil
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -37,6 +35,9 @@ import numpy as np
 import pycolmap
 
 from .. import stereo
+from ..methods.registry import Range
+from ..options import option
+from ..runtime import pool_size, process_pool
 from ..io.colmap_arrays import ply_counts, read_colmap_array, write_colmap_array
 
 BACKENDS = ("auto", "cpu", "cuda")
@@ -58,20 +59,26 @@ class DenseOptions:
     second paper's meshing parameters).
     """
 
-    max_image_size: int = 1000
-    num_sources: int = 4
+    max_image_size: int = option(1000, "longest side of the undistorted images and depth maps",
+                                 flag="--dense-max-image-size", dest="dense_max_image_size", valid=Range(64))
+    num_sources: int = option(4, "source images per depth map, chosen by shared sparse points", flag="--sources",
+                              valid=Range(1, 64))
     min_triangulation_angle: float = 3.0
     min_shared_points: int = 20
-    backend: str = "cpu"  # auto: COLMAP's CUDA PatchMatch where pycolmap has CUDA
+    #: auto: COLMAP's CUDA PatchMatch where pycolmap has CUDA
+    backend: str = option("cpu", "depth maps on the CPU (Tiepoint's plane sweep) or with COLMAP's CUDA PatchMatch; "
+                          "auto uses CUDA when pycolmap has it (the CUDA path has not run on a GPU here, so cpu is "
+                          "the default)", choices=BACKENDS)
     jobs: int = 1
     stereo: stereo.StereoOptions = field(default_factory=stereo.StereoOptions)
-    fusion_min_num_pixels: int = 2
+    fusion_min_num_pixels: int = option(2, "depth map pixels a fused point needs (COLMAP's min_num_pixels)",
+                                        flag="--fusion-min-pixels", valid=Range(1))
     fusion_max_reproj_error: float = 2.0
     fusion_max_depth_error: float = 0.01
     fusion_max_normal_error: float = 20.0
-    mesh: bool = True
-    poisson_depth: int = 10
-    poisson_trim: float = 7.0
+    mesh: bool = option(True, "skip the Poisson mesh", off="--no-mesh")
+    poisson_depth: int = option(10, "Poisson octree depth", valid=Range(1, 16))
+    poisson_trim: float = option(7.0, "Poisson trim: drop surface where the point density is low", valid=Range(0, 100))
     poisson_point_weight: float = 1.0
 
     def __post_init__(self) -> None:
@@ -212,10 +219,10 @@ def _geometric_job(job: tuple) -> None:
 
 
 def _pool_map(func: Callable, jobs: list, workers: int) -> list:
-    if workers <= 1 or len(jobs) <= 1:
+    workers = pool_size(workers, len(jobs))
+    if workers <= 1:
         return [func(j) for j in jobs]
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
+    with process_pool(workers) as pool:
         return list(pool.map(func, jobs))
 
 

@@ -20,6 +20,8 @@ import pycolmap
 
 from ..io.colmap_arrays import model_problem
 from ..io.files import replace_folder
+from ..methods.registry import POSITIVE, Range
+from ..options import option
 
 COLMAP_PEAK_THRESHOLD = 0.02 / 3  # COLMAP's SIFT default, 0.00667
 CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "OPENCV_FISHEYE",
@@ -53,24 +55,39 @@ class SfmOptions:
     experiment runs variants in parallel processes instead.
     """
 
-    camera_model: str = DEFAULT_CAMERA_MODEL
-    single_camera: bool = True
-    camera_params: str = ""
-    max_image_size: int = 3200
-    max_features: int = 8192
-    peak_threshold: float = COLMAP_PEAK_THRESHOLD
-    matcher: str = "auto"
-    sequential_overlap: int = 10
-    threads: int = 1
-    seed: int = 0
+    camera_model: str = option(DEFAULT_CAMERA_MODEL, "COLMAP camera model (RADIAL: focal length, principal point, k1 "
+                               "and k2); SIMPLE_RADIAL (k1 only) was the default before 17 December 2026, and the "
+                               "figures measured before then used it; SIMPLE_RADIAL_FISHEYE for wide action cameras",
+                               choices=CAMERA_MODELS)
+    single_camera: bool = option(True, "one camera per image instead of one for all", off="--camera-per-image")
+    camera_params: str = option("", "known intrinsics as COLMAP's list for the camera model, e.g. 'f,cx,cy,k1,k2' "
+                                "for RADIAL (default: estimated)")
+    max_image_size: int = option(3200, "longest side for feature extraction", valid=Range(1))
+    max_features: int = option(8192, "SIFT features per image", valid=Range(1))
+    peak_threshold: float = option(COLMAP_PEAK_THRESHOLD, "SIFT peak threshold of every variant but the sweep "
+                                   "(COLMAP's default %(default).5f)", valid=POSITIVE)
+    matcher: str = option("auto", "auto: exhaustive up to 100 images, else spatial with GPS, sequential for numbered "
+                          "frames, else retrieval (appearance neighbours from a vocabulary tree trained on the "
+                          "images; the pairs are chosen once and shared by every variant)", choices=MATCHERS)
+    sequential_overlap: int = option(10, "sequential matcher: neighbours per image", flag="--overlap", valid=Range(1))
+    threads: int = option(1, "threads per COLMAP call: 1 gives bit-identical results; more is faster for one "
+                          "variant, but COLMAP's multi-threaded matching and bundle adjustment are not deterministic",
+                          valid=Range(1, 1024))
+    seed: int = option(0, "random seed of every COLMAP stage", valid=Range(0, 2**32 - 1))
     min_model_size: int = 3
-    mapper: str = "incremental"
-    loop_detection: bool = True  # sequential matching: frames that look alike far apart in time are matched too
+    mapper: str = option("incremental", "incremental (COLMAP's, one image at a time), global (COLMAP 4's global "
+                         f"mapper, GLOMAP), hierarchical (clusters mapped apart, then merged), or auto (global from "
+                         f"{GLOBAL_FROM} images)", choices=MAPPERS)
+    #: sequential matching: frames that look alike far apart in time are matched too
+    loop_detection: bool = option(True, "sequential matcher: match only the next frames, not the frames that look "
+                                  "alike far apart in time", off="--no-loop-detection")
     #: SIFT's first octave: COLMAP's -1 doubles the image before the pyramid (four times the pixels); 0 starts at
     #: the image's own size
-    first_octave: int = -1
+    first_octave: int = option(-1, "SIFT's first octave: -1 (COLMAP's) doubles the image before the pyramid, 0 "
+                               "starts at its own size (a quarter of the pixels)", valid=Range(-1, 1))
     #: DSP-SIFT: descriptors pooled over several scales (COLMAP's ``domain_size_pooling``)
-    dsp: bool = False
+    dsp: bool = option(False, "DSP-SIFT: descriptors pooled over several scales (COLMAP's domain_size_pooling; "
+                       "slower, and more matches on dark and noisy images)")
 
     def __post_init__(self) -> None:
         if self.camera_model not in CAMERA_MODELS:
@@ -83,6 +100,14 @@ class SfmOptions:
             raise ValueError("SIFT peak threshold must be positive")
         if self.first_octave not in (-1, 0, 1):
             raise ValueError(f"SIFT first octave must be -1, 0 or 1, not {self.first_octave!r}")
+        for name, low, high in (("max_image_size", 1, None), ("max_features", 1, None), ("threads", 1, 1024),
+                                ("sequential_overlap", 1, None), ("seed", 0, 2**32 - 1), ("min_model_size", 2, None)):
+            v = getattr(self, name)
+            if type(v) is not int or v < low or (high is not None and v > high):
+                raise ValueError(f"{name} must be a whole number from {low}" + (f" to {high}" if high else "")
+                                 + f", not {v!r}")
+        if self.camera_params:
+            camera_params(self.camera_model, self.camera_params)
 
     def todict(self) -> dict[str, Any]:
         return asdict(self)
@@ -108,6 +133,31 @@ class SfmOptions:
 
     #: the detector's options a candidate may set for itself (tune's candidates, compare's variants)
     DETECTOR = ("first_octave", "dsp", "max_image_size")
+
+
+#: the parameters of each camera model, in COLMAP's order
+CAMERA_PARAMS = {"SIMPLE_PINHOLE": "f, cx, cy", "PINHOLE": "fx, fy, cx, cy", "SIMPLE_RADIAL": "f, cx, cy, k",
+                 "RADIAL": "f, cx, cy, k1, k2", "OPENCV": "fx, fy, cx, cy, k1, k2, p1, p2",
+                 "OPENCV_FISHEYE": "fx, fy, cx, cy, k1, k2, k3, k4", "SIMPLE_RADIAL_FISHEYE": "f, cx, cy, k",
+                 "RADIAL_FISHEYE": "f, cx, cy, k1, k2",
+                 "FULL_OPENCV": "fx, fy, cx, cy, k1, k2, p1, p2, k3, k4, k5, k6"}
+
+
+def camera_params(model: str, text: str) -> list[float]:
+    """Known intrinsics as COLMAP's comma list for ``model``: as many finite
+    numbers as the model has parameters, focal lengths positive; ValueError
+    says which."""
+    want = CAMERA_PARAMS[model].split(", ")
+    try:
+        values = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise ValueError(f"camera parameters {text!r} are not numbers ({model}: {CAMERA_PARAMS[model]})") from None
+    if len(values) != len(want) or not all(math.isfinite(v) for v in values):
+        raise ValueError(f"camera parameters {text!r}: {model} takes {len(want)} finite numbers "
+                         f"({CAMERA_PARAMS[model]})")
+    if any(v <= 0 for k, v in zip(want, values) if k.startswith("f")):
+        raise ValueError(f"camera parameters {text!r}: the focal length must be positive")
+    return values
 
 
 def extract(database: Path, image_dir: Path, names: list[str], opts: SfmOptions) -> None:

@@ -49,10 +49,8 @@ import hashlib
 import io
 import json
 import math
-import multiprocessing
 import os
 import re
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -66,6 +64,7 @@ from PIL import Image, TiffImagePlugin
 
 from ..degrade import low_light, vignette
 from ..io.files import write_atomic
+from ..runtime import pool_size, process_pool
 from ..io.images import list_images
 
 #: bump when the same spec would render other files, so a kept survey is rendered again
@@ -616,12 +615,9 @@ def _image_files(terrain: Terrain | ProceduralTerrain, spec: SurveySpec, rays: n
 _WORKER: dict = {}
 
 
-def _start_worker(parent: int, spec: SurveySpec, extent: tuple, targets: list[tuple[float, float]]) -> None:
+def _start_worker(spec: SurveySpec, extent: tuple, targets: list[tuple[float, float]]) -> None:
     """A rendering worker: its own copy of the procedural terrain (the same,
-    from the same seed), dying with the process that started it."""
-    from ..runtime import die_with_parent
-
-    die_with_parent(parent)
+    from the same seed)."""
     terrain = ProceduralTerrain(spec, extent)
     for x, y in targets:
         terrain.paint_target(x, y)
@@ -684,12 +680,11 @@ def make_survey(root: str | Path, spec: SurveySpec | None = None,
 
     work = [(i, centre, r_cw, g) for i, ((_, centre, r_cw), g) in enumerate(zip(poses, gps), 1)]
     # a worker costs a few seconds to start: one per 10 images at most
-    jobs = min(jobs or os.cpu_count() or 1, len(work) // 10) if kind == "procedural" else 1
+    jobs = pool_size(jobs, len(work) // 10) if kind == "procedural" else 1
     with contextlib.ExitStack() as stack:
         if jobs > 1:
-            pool = stack.enter_context(ProcessPoolExecutor(
-                jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_start_worker,
-                initargs=(os.getpid(), spec, extent, [(t[0], t[1]) for t in targets.values()])))
+            pool = stack.enter_context(process_pool(
+                jobs, initializer=_start_worker, initargs=(spec, extent, [(t[0], t[1]) for t in targets.values()])))
             images = pool.map(_render_in_worker, work)
         else:
             rays = camera_rays(spec)

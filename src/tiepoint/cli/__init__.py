@@ -1,0 +1,69 @@
+"""The command line, and nothing else: every command parses its arguments
+and calls the library.  Each command's parser is built beside the command
+(:mod:`.enhance`, :mod:`.measure`, :mod:`.compare`, :mod:`.dense`,
+:mod:`.georeference`, :mod:`.demo`); what they share is in :mod:`.common`.
+
+Exit status: 0 done; 1 the work failed (some files, a fit, a write, output
+cut off by a closed pipe); 2 the command line cannot run as given (an
+unknown method, a bad option value or --param, a missing or unusable input,
+an output that cannot be written, a folder in use).  Every error is one line
+on stderr that starts with ``tiepoint: `` (argparse's usage line may come
+first).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from .. import __version__
+from ..runtime import FolderInUse
+from ..text import printable
+from . import compare, demo, dense, georeference, images
+from .common import HelpFormatter, Parser, UsageError, add_camera_model
+
+__all__ = ["add_camera_model", "build_parser", "main", "UsageError"]
+
+#: the modules of the commands, in the order ``tiepoint --help`` lists them
+COMMANDS = (images, compare, dense, georeference, demo)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = Parser(prog="tiepoint", formatter_class=HelpFormatter, description="Enhance dark, hazy or low-contrast "
+               "survey images for Structure-from-Motion, and measure whether it helped.",
+               epilog="exit status: 0 done, 1 the work failed, 2 the command line cannot run as given")
+    p.add_argument("--version", action="version", version=f"tiepoint {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+    for module in COMMANDS:
+        module.add(sub)
+    return p
+
+
+def _os_reason(e: OSError) -> str:
+    return f"{e.filename}: {e.strerror}" if e.filename and e.strerror else str(e)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run a command line; returns the exit status (0 done, 1 the work
+    failed, 2 the command line cannot run as given)."""
+    args = build_parser().parse_args(argv)
+    try:
+        status = int(args.func(args) or 0)
+        sys.stdout.flush()  # a reader that went away shows here, not as Python exits
+    except BrokenPipeError:  # e.g. tiepoint methods --json | head -1
+        # the Python documentation's way: point stdout at devnull so the flush at exit does not fail again
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 1
+    except (UsageError, FolderInUse) as e:
+        print(f"tiepoint: {printable(e)}", file=sys.stderr)
+        return 2
+    except OSError as e:  # disk full, permissions, a folder gone: the work failed, in one line
+        print(f"tiepoint: {printable(_os_reason(e))}", file=sys.stderr)
+        return 1
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())
