@@ -125,3 +125,32 @@ def test_an_empty_points_file_costs_no_memory(tmp_path):
             "except ValueError as e:\n    print('refused:', e)\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, preexec_fn=limit)
     assert r.returncode == 0 and r.stdout.startswith(f"refused: {model / 'points3D.bin'}: cut short"), r.stderr[-500:]
+
+
+def test_spatial_neighbours_from_the_k_d_tree_are_those_of_every_distance():
+    """The k-d tree (issue 28) gives each image the same nearest neighbours
+    as sorting every distance would, ties (a regular grid) going by name."""
+    import math
+
+    from tiepoint.sfm.pairs import spatial
+
+    def brute(positions, k, max_distance):
+        names = sorted(positions)
+        xy = np.array([positions[n][:2] for n in names], float)
+        out = set()
+        for i, n in enumerate(names):
+            d = [(float(np.hypot(*(xy[j] - xy[i]))), j) for j in range(len(names)) if j != i]
+            for dj, j in sorted(d)[:k]:
+                if dj <= max_distance:
+                    out.add(tuple(sorted((n, names[j]))))
+        return sorted(out)
+
+    rng = np.random.default_rng(3)
+    grid = {f"G{i:03d}": np.array([i % 9 * 10.0, i // 9 * 10.0, 50.0]) for i in range(81)}
+    scattered = {f"S{i:03d}": np.r_[rng.normal(0, 50, 2), 60.0] for i in range(150)}
+    for positions in (grid, scattered):
+        for k, md in ((1, math.inf), (4, math.inf), (8, 15.0), (20, math.inf)):
+            assert spatial(positions, k, md) == brute(positions, k, md)
+    # the corner's four: two at 10 m, one at 14.1 m, and of the two at 20 m the first by name (G002, not G018)
+    assert [p for p in spatial(grid, 4) if p[0] == "G000"] == [("G000", "G001"), ("G000", "G002"), ("G000", "G009"),
+                                                              ("G000", "G010")]

@@ -126,6 +126,16 @@ def output_folder(path: Path, option: str) -> None:
         raise UsageError(f"{option} {path}: cannot write in {base} ({e.strerror or e})") from None
 
 
+def tables_and_report(workspace: Path, no_report: bool) -> int:
+    """Print an experiment's tables.md, and write its report unless ``no_report``."""
+    print((workspace / "tables.md").read_text())
+    if not no_report:
+        from ..report.html import build_report
+
+        print(f"report: {build_report(workspace)}", file=sys.stderr)
+    return 0
+
+
 def quiet_colmap(verbose: bool) -> None:
     import pycolmap
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from .common import (OVERWRITE_HELP, POSITIVE_FLOAT, UsageError, add_dense_options, add_fields, add_geo_options,
                      add_sfm_options, add_tune_options, check_names, command, dense_options, from_args, geo_options,
-                     output_folder, pipelines, quiet_colmap, scheduler, sfm_options, tune_options)
+                     output_folder, pipelines, quiet_colmap, scheduler, sfm_options, tables_and_report, tune_options)
 
 COMPARE = """\
   tiepoint compare lom/sofa/low ws-sofa --methods clahe,proposed \\
@@ -126,7 +126,7 @@ def run_compare(args: argparse.Namespace) -> int:
             Experiment(args.images, args.workspace, opts).run(command=command_line)
     except (ExperimentError, ValueError) as e:
         return _failed(e, isinstance(e, WorkFailed))
-    return _tables_and_report(Path(args.workspace), args.no_report)
+    return tables_and_report(Path(args.workspace), args.no_report)
 
 
 def _failed(e: Exception, work: bool) -> int:
@@ -134,15 +134,6 @@ def _failed(e: Exception, work: bool) -> int:
 
     print(f"tiepoint: {printable(e)}", file=sys.stderr)
     return 1 if work else 2
-
-
-def _tables_and_report(workspace: Path, no_report: bool) -> int:
-    print((workspace / "tables.md").read_text())
-    if not no_report:
-        from ..report.html import build_report
-
-        print(f"report: {build_report(workspace)}", file=sys.stderr)
-    return 0
 
 
 def run_tune(args: argparse.Namespace) -> int:

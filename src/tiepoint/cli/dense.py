@@ -8,7 +8,8 @@ import json
 import sys
 from pathlib import Path
 
-from .common import JOBS, UsageError, add_dense_options, command, dense_options, output_folder, quiet_colmap
+from .common import (JOBS, UsageError, add_dense_options, command, dense_options, output_folder, quiet_colmap,
+                     tables_and_report)
 
 DENSE = """\
   tiepoint dense ws-sofa                          # every variant of an experiment that has its sparse models
@@ -54,7 +55,6 @@ def run_dense(args: argparse.Namespace) -> int:
     from ..io.files import strict_json
     from ..sfm.dense import DenseError, dense_reconstruct
     from ..text import printable
-    from .compare import _tables_and_report
 
     quiet_colmap(args.verbose)
     target = Path(args.workspace)
@@ -64,7 +64,7 @@ def run_dense(args: argparse.Namespace) -> int:
         dopts = dense_options(args, jobs=args.jobs or 1)
         if Workspace(target).experiment.is_file():
             densify(target, dopts, args.mapper, bool(args.jobs), " ".join(["tiepoint"] + sys.argv[1:]))
-            return _tables_and_report(target, args.no_report)
+            return tables_and_report(target, args.no_report)
         if not args.images:
             raise UsageError(f"{target}: not an experiment workspace (no experiment.json); for a COLMAP model "
                              "give --images")

@@ -150,7 +150,7 @@ def _triangulate_views(name: str, views, iterations: int = 10) -> Triangulated:
                                                                       for v in views])
 
 
-def _apply(m: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+def apply_transform(m: np.ndarray, xyz: np.ndarray) -> np.ndarray:
     return xyz @ m[:, :3].T + m[:, 3]
 
 
@@ -197,7 +197,7 @@ def robust_similarity(src: np.ndarray, dst: np.ndarray, threshold: float | None 
     for idx in samples:
         m = umeyama(src[list(idx)], dst[list(idx)])
         if m is not None:
-            fits.append(np.linalg.norm(_apply(m, src) - dst, axis=1))
+            fits.append(np.linalg.norm(apply_transform(m, src) - dst, axis=1))
     if not fits:
         return None, np.zeros(n, bool), threshold or floor
     if threshold is None:
@@ -259,7 +259,7 @@ def georeference(rec: pycolmap.Reconstruction, gcp: GcpFile, control: list[str],
     local = transformed(rec, np.c_[m[:, :3], m[:, 3] - origin])
     out: dict[str, Any] = {"method": f"gcp-{mode}"}
     if mode == "bundle":
-        targets = [ControlTarget(n, gcp.targets[n].xyz - origin, _apply(m, tri[n].xyz[None])[0] - origin,
+        targets = [ControlTarget(n, gcp.targets[n].xyz - origin, apply_transform(m, tri[n].xyz[None])[0] - origin,
                                  tri[n].views_used) for i, n in enumerate(ctrl) if inliers[i]]
         out["bundle"] = adjust(local, targets, std_xy, None if gcp.flat_z and flat_z_free else std_z)
         ids = sorted(local.points3D)

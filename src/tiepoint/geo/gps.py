@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import pycolmap
 
-from .georeference import GeoError, _apply, robust_similarity, transformed
+from .georeference import GeoError, apply_transform, robust_similarity, transformed
 
 GPS_IFD = 0x8825
 _LAT_REF, _LAT, _LON_REF, _LON, _ALT_REF, _ALT = 1, 2, 3, 4, 5, 6
@@ -160,7 +160,7 @@ def align_to_gps(rec: pycolmap.Reconstruction, positions: dict[str, np.ndarray],
         raise GeoError(f"no similarity fits three or more of the {len(common)} GPS positions within {thr:.3g} m; "
                          "are the cameras on one line?")
     m = np.c_[m[:, :3], m[:, 3] + origin]
-    got = _apply(m, src)
+    got = apply_transform(m, src)
     res = [{"name": n, "e_xy": float(np.hypot(*(got[i, :2] - dst[i, :2]))), "e_z": float(abs(got[i, 2] - dst[i, 2])),
             "inlier": bool(inliers[i]), "x": float(got[i, 0]), "y": float(got[i, 1]), "z": float(got[i, 2]),
             "gps": [float(c) for c in dst[i]]} for i, n in enumerate(common)]

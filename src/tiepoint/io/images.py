@@ -448,8 +448,13 @@ def _tiff_source_tags(source: bytes) -> tuple[dict, dict, str, bool]:
     """IFD0 tags (value, type) of a TIFF-structured file that are not about
     its pixel layout, its EXIF and GPS sub-IFDs, its byte order, and
     whether its pixels are compressed."""
+    from PIL import TiffImagePlugin
+
     exif = tiff_ifd0(source)
-    info = exif._info  # the directory, with each tag's TIFF type
+    info = TiffImagePlugin.ImageFileDirectory_v2(ifh=source[:8])  # the directory, with each tag's TIFF type
+    fp = io.BytesIO(source)
+    fp.seek(info.next)
+    info.load(fp)
     keep = {t: (info[t], info.tagtype.get(t)) for t in info if t not in _TIFF_STRUCTURE and t not in _DNG_TAGS}
     sub = {0x8769: dict(exif.get_ifd(0x8769)), 0x8825: dict(exif.get_ifd(0x8825))}
     return keep, sub, "<" if source[:2] == b"II" else ">", exif.get(259, 1) not in (1, None)

@@ -22,7 +22,7 @@ RGB_TO_YIQ = np.array(
 YIQ_TO_RGB = np.linalg.inv(RGB_TO_YIQ)
 LUMA_WEIGHTS = RGB_TO_YIQ[0]
 
-_SCALE = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}
+SCALE = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}
 SUPPORTED_DTYPES = ("uint8", "uint16", "float32")
 
 
@@ -67,7 +67,7 @@ def to_float(image: np.ndarray) -> np.ndarray:
     channel becomes HxW."""
     if image.ndim == 3 and image.shape[2] == 1:
         image = image[..., 0]
-    scale = _SCALE.get(image.dtype)
+    scale = SCALE.get(image.dtype)
     if scale is None:
         out = np.array(image, dtype=np.float32, copy=True)
         np.clip(out, 0.0, 1.0, out=out)
@@ -80,7 +80,7 @@ def from_float(image: np.ndarray, dtype: np.dtype, like_shape: tuple[int, ...]) 
     """Quantise float32 [0, 1] to ``dtype`` once (round half up, clip) and give
     it the channel layout of ``like_shape``."""
     dtype = np.dtype(dtype)
-    scale = _SCALE.get(dtype)
+    scale = SCALE.get(dtype)
     if scale is None:
         out = np.clip(image, 0.0, 1.0).astype(np.float32, copy=False)
     else:
@@ -129,7 +129,7 @@ def grey8(image: np.ndarray) -> np.ndarray:
     colour, _ = split_alpha(image)
     if colour.ndim == 3 and colour.shape[2] == 1:
         colour = colour[..., 0]
-    scale = 255.0 / _SCALE.get(colour.dtype, 1.0)
+    scale = 255.0 / SCALE.get(colour.dtype, 1.0)
     if colour.ndim == 2:
         if colour.dtype == np.uint8:
             return colour.copy()

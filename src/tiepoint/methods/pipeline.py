@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from .. import kernels as K
-from .colour import _SCALE, check_image, luminance, merge_alpha, split_alpha, to_float
+from .colour import SCALE, check_image, luminance, merge_alpha, split_alpha, to_float
 from .steps import bilateral8, from_levels8
 from . import rgb8
 from .registry import LUMA, METHODS, STEPS, Step
@@ -166,7 +166,7 @@ def run(image: np.ndarray, pipeline: Pipeline) -> np.ndarray:
     else:
         f = np.empty(colour.shape, np.float32)
         y = np.empty(colour.shape[:2], np.float32)
-        K.to_float_luma(np.ascontiguousarray(colour), np.float32(1.0 / _SCALE.get(colour.dtype, 1.0)), f, y)
+        K.to_float_luma(np.ascontiguousarray(colour), np.float32(1.0 / SCALE.get(colour.dtype, 1.0)), f, y)
         y_old = y  # f and y are this function's own buffers from here on
         for call in calls:
             if call.step.domain_for(call.values) == LUMA:

@@ -23,7 +23,7 @@ import numpy as np
 
 from .. import kernels as K
 from .registry import LUMA
-from .steps import _HIST_BINS, autocontrast_map, bilateral8_striped
+from .steps import HIST_BINS, autocontrast_map, bilateral8_striped
 
 #: Steps that start by quantising Y to 256 levels, so the levels can be made
 #: straight from the image.
@@ -67,7 +67,7 @@ def run(colour: np.ndarray, calls: list, bilateral: dict | None = None) -> np.nd
     scale = np.float32(1.0 / 255.0) if y.dtype == np.uint8 else np.float32(1.0)
     stretch = None
     if auto is not None:
-        hists = K.luma_histograms_rgb8(colour, y, scale, _HIST_BINS)
+        hists = K.luma_histograms_rgb8(colour, y, scale, HIST_BINS)
         stretch = autocontrast_map(hists, auto.values["low"], auto.values["high"])
     lo, gain = stretch if stretch is not None else (np.float32(0.0), np.float32(1.0))
     if bilateral is None:

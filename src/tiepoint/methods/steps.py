@@ -18,7 +18,7 @@ import numpy as np
 from .. import kernels as K
 from .colour import LUMA_WEIGHTS
 
-_HIST_BINS = 4096
+HIST_BINS = 4096
 
 
 def _hist_percentiles(hist: np.ndarray, fractions: tuple[float, ...]) -> list[float]:
@@ -37,7 +37,7 @@ def _hist_percentiles(hist: np.ndarray, fractions: tuple[float, ...]) -> list[fl
 
 
 def _percentiles(plane: np.ndarray, fractions: tuple[float, ...]) -> list[float]:
-    return _hist_percentiles(K.channel_histograms(plane[..., None], _HIST_BINS)[0], fractions)
+    return _hist_percentiles(K.channel_histograms(plane[..., None], HIST_BINS)[0], fractions)
 
 
 def to_levels8(y: np.ndarray) -> np.ndarray:
@@ -207,7 +207,7 @@ def autocontrast(img: np.ndarray, low: float = 0.8, high: float = 99.2, _inplace
     pipeline reuse its own buffer.)
     """
     img = np.ascontiguousarray(from_levels8(img), dtype=np.float32)
-    hists = K.channel_histograms(img if img.ndim == 3 else img[..., None], _HIST_BINS)
+    hists = K.channel_histograms(img if img.ndim == 3 else img[..., None], HIST_BINS)
     stretch = autocontrast_map(hists, low, high)
     out = img if _inplace else img.copy()
     if stretch is not None:

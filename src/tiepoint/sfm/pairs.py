@@ -63,17 +63,33 @@ def sequential(names: list[str], overlap: int = 10) -> list[Pair]:
 
 def spatial(positions: dict[str, np.ndarray], neighbours: int = 10, max_distance: float = math.inf) -> list[Pair]:
     """Each image with its nearest ``neighbours`` by horizontal distance
-    (metres), within ``max_distance``; symmetric."""
+    (metres), within ``max_distance``; symmetric.  The candidates come from
+    a k-d tree (scipy's ``cKDTree``, as OpenSfM finds its GPS neighbours),
+    in n log n rather than the n x n distances (800 MB at 10,000 images);
+    equal distances go by name, as a stable sort of every distance would
+    order them, so the pairs are the same whatever the tree's order."""
+    from scipy.spatial import cKDTree
+
     names = sorted(positions)
     if len(names) < 2:
         return []
     xy = np.array([positions[n][:2] for n in names], float)
-    d = np.linalg.norm(xy[:, None, :] - xy[None, :, :], axis=2)
-    np.fill_diagonal(d, np.inf)
+    tree = cKDTree(xy)
     out = set()
+    k = min(len(names), neighbours + 1)
     for i, n in enumerate(names):
-        for j in np.argsort(d[i], kind="stable")[:neighbours]:
-            if d[i, j] <= max_distance:
+        ask = min(len(names), k + 8)
+        while True:  # enough candidates that every one tied with the last neighbour is among them
+            _, found = tree.query(xy[i], k=ask)
+            found = np.atleast_1d(found)
+            d = np.linalg.norm(xy[found] - xy[i], axis=1)
+            others = [(float(dj), int(j)) for dj, j in zip(d, found) if j != i and j < len(names)]
+            others.sort()
+            if ask >= len(names) or len(others) <= neighbours or others[neighbours][0] > others[neighbours - 1][0]:
+                break
+            ask = min(len(names), ask * 2)
+        for dj, j in others[:neighbours]:
+            if dj <= max_distance:
                 out.add(_pair(n, names[j]))
     return sorted(out)
 

@@ -43,7 +43,6 @@ EXIF focal length (35 mm equivalent), as a camera writes them.
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import hashlib
 import io
@@ -628,6 +627,80 @@ def _render_in_worker(job: tuple) -> tuple[bytes, bytes]:
     return _image_files(_WORKER["terrain"], _WORKER["spec"], _WORKER["rays"], *job)
 
 
+def _targets(spec: SurveySpec, terrain, rng: np.random.Generator, dx: float, dy: float) -> dict[str, np.ndarray]:
+    """The targets, on a jittered grid over the block inside the image
+    footprints, painted onto the terrain."""
+    targets = {}
+    k = int(math.ceil(math.sqrt(spec.targets)))
+    xs = np.linspace(0.05 * dx, (spec.cols - 1) * dx - 0.05 * dx, k)
+    ys = np.linspace(0.05 * dy, (spec.rows - 1) * dy - 0.05 * dy, k)
+    for i, (tx, ty) in enumerate([(x, y) for y in ys for x in xs][:spec.targets]):
+        tx += rng.uniform(-1, 1)
+        ty += rng.uniform(-1, 1)
+        terrain.paint_target(tx, ty)
+        targets[f"gcp{i + 1:02d}"] = np.array([tx, ty, terrain.height_at(tx, ty)])
+    return targets
+
+
+def _flight(spec: SurveySpec, terrain, rng: np.random.Generator, dx: float, dy: float) -> list[tuple]:
+    """The flight: serpentine lines, each pose ``(name, centre, rotation)``
+    drawn in flight order."""
+    tilt = math.radians(spec.tilt_deg)
+    poses = []
+    for r in range(spec.rows):
+        cols = range(spec.cols) if r % 2 == 0 else reversed(range(spec.cols))  # serpentine flight lines
+        for c in cols:
+            centre = np.array([c * dx + rng.normal(0, 0.5), r * dy + rng.normal(0, 0.5),
+                               spec.altitude + terrain.mean_z + rng.normal(0, 0.5)])
+            poses.append((f"IMG_{len(poses) + 1:04d}.jpg", centre,
+                           _rotation(rng.normal(0, tilt), rng.normal(0, tilt), rng.normal(0, tilt))))
+    return poses
+
+
+def _seen(cam: pycolmap.Camera, spec: SurveySpec, name: str, centre: np.ndarray, r_cw: np.ndarray,
+          targets: dict[str, np.ndarray]) -> list[tuple]:
+    """The targets an image sees, with their pixel positions (gcp_list.txt rows)."""
+    rows = []
+    for tname, t in targets.items():
+        pc = r_cw @ (t - centre)
+        if pc[2] <= 0:
+            continue
+        px, py = cam.img_from_cam(pc)
+        if 8 <= px < spec.width - 8 and 8 <= py < spec.height - 8:
+            rows.append((t, px, py, name, tname))
+    return rows
+
+
+def _images(spec: SurveySpec, terrain, extent, targets, work: list[tuple], jobs: int, kind: str):
+    """Each image's bright and dark JPEG, in order: in this process, or on
+    the procedural terrain in ``jobs`` processes."""
+    # a worker costs a few seconds to start: one per 10 images at most
+    jobs = pool_size(jobs, len(work) // 10) if kind == "procedural" else 1
+    if jobs > 1:
+        with process_pool(jobs, initializer=_start_worker,
+                          initargs=(spec, extent, [(t[0], t[1]) for t in targets.values()])) as pool:
+            yield from pool.map(_render_in_worker, work)
+        return
+    rays = camera_rays(spec)
+    yield from (_image_files(terrain, spec, rays, *job) for job in work)
+
+
+def _gcp_text(spec: SurveySpec, origin: np.ndarray, rows: list[tuple]) -> bytes:
+    lines = [spec.crs or LOCAL_FRAME]
+    lines += [f"{g[0]:.4f}\t{g[1]:.4f}\t{g[2]:.4f}\t{px:.3f}\t{py:.3f}\t{n}\t{tn}"
+              for g, px, py, n, tn in ((t + origin, px, py, n, tn) for t, px, py, n, tn in rows)]
+    return ("\n".join(lines) + "\n").encode()
+
+
+def _targets_csv(targets: dict[str, np.ndarray]) -> bytes:
+    buf = io.StringIO()
+    wr = csv.writer(buf)
+    wr.writerow(["name", "x", "y", "z"])
+    for n, t in targets.items():
+        wr.writerow([n, f"{t[0]:.4f}", f"{t[1]:.4f}", f"{t[2]:.4f}"])
+    return buf.getvalue().encode()
+
+
 def make_survey(root: str | Path, spec: SurveySpec | None = None,
                 progress: Callable[[int, int], None] | None = None, jobs: int = 1) -> Survey:
     """Render the survey into ``root`` (see the module docstring);
@@ -641,33 +714,13 @@ def make_survey(root: str | Path, spec: SurveySpec | None = None,
         raise SurveyFolderError(foreign)
     (root / "survey.json").unlink(missing_ok=True)  # the survey is complete again when it is rewritten
     rng = np.random.default_rng(spec.seed + 1)
-    f = spec.focal_px
     extent, foot_w, foot_h, dx, dy = _extent(spec)
     kind = terrain_kind(spec)
     terrain = (Terrain if kind == "raster" else ProceduralTerrain)(spec, extent)
-    # targets on a jittered grid over the block, inside the image footprints
-    targets = {}
-    k = int(math.ceil(math.sqrt(spec.targets)))
-    xs = np.linspace(0.05 * dx, (spec.cols - 1) * dx - 0.05 * dx, k)
-    ys = np.linspace(0.05 * dy, (spec.rows - 1) * dy - 0.05 * dy, k)
-    for i, (tx, ty) in enumerate([(x, y) for y in ys for x in xs][:spec.targets]):
-        tx += rng.uniform(-1, 1)
-        ty += rng.uniform(-1, 1)
-        terrain.paint_target(tx, ty)
-        targets[f"gcp{i + 1:02d}"] = np.array([tx, ty, terrain.height_at(tx, ty)])
-    # the flight: serpentine lines, each pose drawn in flight order
-    tilt = math.radians(spec.tilt_deg)
-    poses = []
-    for r in range(spec.rows):
-        cols = range(spec.cols) if r % 2 == 0 else reversed(range(spec.cols))  # serpentine flight lines
-        for c in cols:
-            centre = np.array([c * dx + rng.normal(0, 0.5), r * dy + rng.normal(0, 0.5),
-                               spec.altitude + terrain.mean_z + rng.normal(0, 0.5)])
-            poses.append((f"IMG_{len(poses) + 1:04d}.jpg", centre,
-                           _rotation(rng.normal(0, tilt), rng.normal(0, tilt), rng.normal(0, tilt))))
+    targets = _targets(spec, terrain, rng, dx, dy)
+    poses = _flight(spec, terrain, rng, dx, dy)
     gps = ([tuple(float(v) for v in fix) for fix in gps_fixes(spec, np.array([c for _, c, _ in poses]))]
            if spec.crs else [None] * len(poses))
-
     truth = pycolmap.Reconstruction()
     cam = spec.camera()
     cam.camera_id = 1
@@ -679,57 +732,34 @@ def make_survey(root: str | Path, spec: SurveySpec | None = None,
         files[rel] = _record(data)
 
     work = [(i, centre, r_cw, g) for i, ((_, centre, r_cw), g) in enumerate(zip(poses, gps), 1)]
-    # a worker costs a few seconds to start: one per 10 images at most
-    jobs = pool_size(jobs, len(work) // 10) if kind == "procedural" else 1
-    with contextlib.ExitStack() as stack:
-        if jobs > 1:
-            pool = stack.enter_context(process_pool(
-                jobs, initializer=_start_worker, initargs=(spec, extent, [(t[0], t[1]) for t in targets.values()])))
-            images = pool.map(_render_in_worker, work)
-        else:
-            rays = camera_rays(spec)
-            images = (_image_files(terrain, spec, rays, *job) for job in work)
-        centres, cameras, gcp_rows = {}, {}, []
-        for image_id, ((name, centre, r_cw), fix, (bright, dark)) in enumerate(zip(poses, gps, images), 1):
-            write(f"bright/{name}", bright)
-            write(f"dark/{name}", dark)
-            pose = pycolmap.Rigid3d(pycolmap.Rotation3d(r_cw), -r_cw @ centre)
-            truth.add_image_with_trivial_frame(pycolmap.Image(name=name, camera_id=1, image_id=image_id), pose)
-            centres[name] = centre
-            cameras[name] = {"centre": centre.tolist(), "gps": None if fix is None else list(fix)}
-            for tname, t in targets.items():
-                pc = r_cw @ (t - centre)
-                if pc[2] <= 0:
-                    continue
-                px, py = cam.img_from_cam(pc)
-                if 8 <= px < spec.width - 8 and 8 <= py < spec.height - 8:
-                    gcp_rows.append((t, px, py, name, tname))
-            if progress is not None:
-                progress(image_id, len(poses))
+    centres, cameras, gcp_rows = {}, {}, []
+    images = _images(spec, terrain, extent, targets, work, jobs, kind)
+    for image_id, ((name, centre, r_cw), fix, (bright, dark)) in enumerate(zip(poses, gps, images), 1):
+        write(f"bright/{name}", bright)
+        write(f"dark/{name}", dark)
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(r_cw), -r_cw @ centre)
+        truth.add_image_with_trivial_frame(pycolmap.Image(name=name, camera_id=1, image_id=image_id), pose)
+        centres[name] = centre
+        cameras[name] = {"centre": centre.tolist(), "gps": None if fix is None else list(fix)}
+        gcp_rows += _seen(cam, spec, name, centre, r_cw, targets)
+        if progress is not None:
+            progress(image_id, len(poses))
     for rel in _images_under(root):  # images of an earlier, larger survey in this folder
         if rel not in files and _rendered_name(rel):
             (root / rel).unlink()
     (root / "truth").mkdir(parents=True, exist_ok=True)
     truth.write(root / "truth")
     for p in sorted((root / "truth").iterdir()):
-        data = p.read_bytes()
-        files[f"truth/{p.name}"] = _record(data)
+        files[f"truth/{p.name}"] = _record(p.read_bytes())
     height, res = terrain.truth_grid()
     buf = io.BytesIO()
     np.savez_compressed(buf, height=height, x0=terrain.x0, y_top=terrain.y1, res=res)
     write("terrain.npz", buf.getvalue())
     origin = np.array(spec.origin) if spec.crs else np.zeros(3)
-    lines = [spec.crs or LOCAL_FRAME]
-    lines += [f"{g[0]:.4f}\t{g[1]:.4f}\t{g[2]:.4f}\t{px:.3f}\t{py:.3f}\t{n}\t{tn}"
-              for g, px, py, n, tn in ((t + origin, px, py, n, tn) for t, px, py, n, tn in gcp_rows)]
-    write("gcp_list.txt", ("\n".join(lines) + "\n").encode())
-    buf = io.StringIO()
-    wr = csv.writer(buf)
-    wr.writerow(["name", "x", "y", "z"])
-    for n, t in targets.items():
-        wr.writerow([n, f"{t[0]:.4f}", f"{t[1]:.4f}", f"{t[2]:.4f}"])
-    write("targets.csv", buf.getvalue().encode())
+    write("gcp_list.txt", _gcp_text(spec, origin, gcp_rows))
+    write("targets.csv", _targets_csv(targets))
     gps_error = _in_crs(spec, np.array(gps)) - (np.array(list(centres.values())) + origin) if spec.crs else None
+    f = spec.focal_px
     meta = {"spec": asdict(spec), "focal_px": f, "footprint_m": [foot_w, foot_h], "spacing_m": [dx, dy],
             "gsd_m": spec.altitude / f, "images": len(centres), "renderer": RENDERER, "terrain": kind,
             "camera": {"model": cam.model.name, "params": list(cam.params)},
