@@ -313,6 +313,51 @@ def measure(ws: Workspace, name: str, seed: int, sample: Sample, mapped: bool = 
             "inliers_per_pair": f.matches / max(f.verified_pairs, 1), **out}
 
 
+def patch_registration(models: list[pycolmap.Reconstruction], patches: list[list[str]]) -> tuple[set[str], int, int]:
+    """What a sample's models register as a user counts it: in each patch,
+    the images of the one model that holds most of them (most 3D points
+    where two hold as many), models that are degenerate fits left out
+    (:func:`~tiepoint.sfm.reconstruct.is_model`); two models inside one
+    patch are a split, not a registration.  The images so registered, and
+    the 3D points and observations of the models that counted."""
+    real = [m for m in models if R.is_model(m)]
+    regs = [{m.image(i).name for i in m.reg_image_ids()} for m in real]
+    registered: set[str] = set()
+    counted: set[int] = set()
+    for patch in patches:
+        scored = [(len(regs[k] & set(patch)), real[k].num_points3D(), -k) for k in range(len(real))]
+        if not scored or max(scored)[0] == 0:
+            continue
+        k = -max(scored)[2]
+        registered |= regs[k] & set(patch)
+        counted.add(k)
+    return (registered, sum(real[k].num_points3D() for k in counted),
+            sum(real[k].compute_num_observations() for k in counted))
+
+
+def sample_measures(ws: Workspace, name: str, seed: int, sample: Sample) -> dict[str, Any]:
+    """Every measure a sample's run of a candidate gives, for studying the
+    score (benchmarks/tune_study.py): per sample image its keypoints and,
+    from the verified matches, inliers, matched features and tracks
+    (:func:`~tiepoint.sfm.reconstruct.match_stats`); from the models, the
+    images registered in any model and per patch (:func:`patch_registration`),
+    with their 3D points and observations."""
+    v = ws.variant(name)
+    f = R.feature_stats(v.database)
+    n = max(len(sample.images), 1)
+    m = R.match_stats(v.database, sample.images)
+    models = R.load_models(v.sparse(seed)) if v.sparse(seed).is_dir() else []
+    reg, pts, obs = patch_registration(models, sample.patches)
+    anyreg = {mm.image(i).name for mm in models for i in mm.reg_image_ids()}
+    return {"keypoints": sample_keypoints(f.keypoints_per_image, sample.images),
+            "inliers": m["inliers"] / n, "matched": m["matched"] / n, "tracks": m["tracks"] / n,
+            "tracks3": m["tracks3"] / n, "verified_pairs": m["verified_pairs"], "pairs": len(sample.pairs),
+            "registered": len(reg), "registered_any": len(anyreg), "models": len(models),
+            "real_models": sum(R.is_model(mm) for mm in models), "points3D": pts, "observations": obs,
+            "points3D_all": sum(mm.num_points3D() for mm in models),
+            "observations_all": sum(mm.compute_num_observations() for mm in models)}
+
+
 #: the measures only a mapping of the sample gives (None in the row of a candidate not mapped)
 UNMAPPED = ("registered", "points3D", "observations", "models", "verified_pairs", "verified_share",
             "inliers_per_pair")
@@ -536,13 +581,14 @@ def check_options(opts: TuneOptions) -> None:
 @dataclass
 class Drawn:
     """The sample a tune drew: the images and pairs, the size its features
-    are taken at (``px``), the pairs file, and whether the appearance
-    neighbours chose it."""
+    are taken at (``px``), the pairs file, whether the appearance
+    neighbours chose it, and the sample images' longest side."""
 
     sample: Sample
     px: int
     pairs_file: Path
     by_appearance: bool
+    side: int | None = None
 
 
 def draw_sample(probe: StageContext, ws: Workspace, opts: TuneOptions, log: Callable[[str], None]) -> Drawn:
@@ -565,13 +611,14 @@ def draw_sample(probe: StageContext, ws: Workspace, opts: TuneOptions, log: Call
         if len(positions) != len(names) and not frames:
             neighbours = look.neighbours(ws, images, names, opts.sfm, max(opts.patch, 10), log)
     sample = choose_sample(names, size, opts.patch, positions, neighbours, frames)
-    px = opts.image_size or sample_image_size(opts.sfm.max_image_size, long_side(images, sample.images))
+    side = long_side(images, sample.images)
+    px = opts.image_size or sample_image_size(opts.sfm.max_image_size, side)
     pairs_file = ws.pairs(f"tune-{fingerprint(sample.pairs)}")
     if not pairs_file.exists():
         P.write_pairs(pairs_file, sample.pairs)
     log(f"tune: sample of {len(sample.images)} of {len(names)} images ({sample.how}, {len(sample.patches)} "
         f"patches, {len(sample.pairs)} pairs), features at up to {px} px")
-    return Drawn(sample, px, pairs_file, neighbours is not None)
+    return Drawn(sample, px, pairs_file, neighbours is not None, side)
 
 
 def _rounds(runs: "SampleRuns", opts: TuneOptions, sample: Sample) -> tuple[list[dict[str, Any]], list[list[str]]]:

@@ -391,6 +391,69 @@ def feature_stats(database: Path) -> FeatureStats:
         db.close()
 
 
+#: a model is a model where each registered image holds this many of its 3D points on average, and it has
+#: at least MODEL_MIN_POINTS: below, a "registration" is a degenerate fit (4 images over 3 points, reprojection 0)
+MODEL_POINTS_PER_IMAGE, MODEL_MIN_POINTS = 2, 10
+
+
+def is_model(rec: pycolmap.Reconstruction) -> bool:
+    """Whether a reconstruction is a model and not a degenerate fit: two
+    images or more, at least :data:`MODEL_MIN_POINTS` 3D points and
+    :data:`MODEL_POINTS_PER_IMAGE` per registered image."""
+    n, pts = rec.num_reg_images(), rec.num_points3D()
+    return n >= 2 and pts >= max(MODEL_MIN_POINTS, MODEL_POINTS_PER_IMAGE * n)
+
+
+def match_stats(database: Path, names: list[str] | None = None) -> dict[str, Any]:
+    """What the verified matches of a database hold, before any mapping
+    (deterministic, unlike a model): the verified pairs and their inlier
+    matches, and the *tracks* they chain: features joined by verified
+    matches across images (connected components of the match graph), the
+    candidates for 3D points.  ``tracks`` counts those seen in at least two
+    images, ``tracks3`` in three or more, ``matched`` the features in at
+    least one verified match; per image of ``names`` (all the database's
+    where None) where ``per_image`` is wanted, divide by their number.
+    Noise gives keypoints that match nothing, so it adds none of these."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    db = pycolmap.Database.open(database)
+    try:
+        images = {im.image_id: im.name for im in db.read_all_images()}
+        keep = set(images) if names is None else {i for i, n in images.items() if n in set(names)}
+        counts = {i: int(db.num_keypoints_for_image(i)) for i in keep}
+        pair_ids, geos = db.read_two_view_geometries()
+    finally:
+        db.close()
+    offset, start = {}, 0
+    for i in sorted(keep):
+        offset[i], start = start, start + counts[i]
+    rows, cols, pairs, inliers = [], [], 0, 0
+    for pid, g in zip(pair_ids, geos):
+        a, b = pycolmap.pair_id_to_image_pair(pid)
+        m = np.asarray(g.inlier_matches)
+        if a not in keep or b not in keep or len(m) == 0:
+            continue
+        pairs += 1
+        inliers += len(m)
+        rows.append(m[:, 0].astype(np.int64) + offset[a])
+        cols.append(m[:, 1].astype(np.int64) + offset[b])
+    out = {"verified_pairs": pairs, "inliers": inliers, "tracks": 0, "tracks3": 0, "matched": 0}
+    if not rows or start == 0:
+        return out
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    graph = coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(start, start))
+    _, label = connected_components(graph, directed=False)
+    node_image = np.repeat(np.array(sorted(keep)), [counts[i] for i in sorted(keep)])
+    touched = np.zeros(start, bool)
+    touched[r] = touched[c] = True
+    lab, img = label[touched], node_image[touched]
+    views = np.unique(np.stack([lab, img]), axis=1)[0]  # one (track, image) each
+    per_track = np.bincount(views)
+    out.update(tracks=int((per_track >= 2).sum()), tracks3=int((per_track >= 3).sum()), matched=int(touched.sum()))
+    return out
+
+
 def model_stats(models: list[pycolmap.Reconstruction], names: list[str]) -> dict[str, Any]:
     """The measures of the papers' tables for a list of models (largest
     first): per model registered images, 3D points, observations (tie
