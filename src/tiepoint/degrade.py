@@ -106,7 +106,7 @@ def falloff(shape: tuple[int, ...], strength: float, power: float = 2.0,
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     cx, cy = centre[0] * (w - 1), centre[1] * (h - 1)
     r = np.hypot((xx - cx) / max(cx, 1.0), (yy - cy) / max(cy, 1.0)) / np.sqrt(2.0)
-    return (1.0 - np.float32(strength) * np.power(r, np.float32(power))).astype(np.float32)
+    return 1.0 - np.float32(strength) * np.power(r, np.float32(power))  # float64, as vignetting has always been
 
 
 def night(image: np.ndarray, gain: float = 0.015, photons: float = 200.0, read_noise: float = 2.0,
