@@ -83,7 +83,8 @@ def study_sample(images: Path, work: Path, cands: list[Candidate], seed: int, a)
     probe = StageContext.open(images, ws.tune, ExperimentOptions(methods=[], thresholds=[], sfm=sfm), lambda m: None)
     drawn = draw_sample(probe, ws, opts, lambda m: None)
     px = a.sample_image_size or min(a.max_image_size, drawn.side or a.max_image_size)
-    eo = ExperimentOptions(names=drawn.sample.images, pairs=drawn.pairs_file, quality=False, georeference=False,
+    eo = ExperimentOptions(names=drawn.sample.images, pairs=drawn.pairs_file, patches=drawn.sample.patches,
+                           quality=False, georeference=False,
                            jobs=1, sfm=replace(sfm, max_image_size=px), methods=[], thresholds=[])
     ctx = StageContext.open(images, ws.tune, eo, lambda m: None, inside=ws.root)
     t = time.perf_counter()

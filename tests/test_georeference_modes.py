@@ -217,7 +217,7 @@ def test_metre_good_control_under_a_centimetre_prior_gets_the_warning_and_a_fitt
     errors = {n: np.r_[rng.normal(0, 1.0, 2), 0.0] for n in CONTROL}  # XY good to a metre, as copr's
     g = _gcp_file(tmp_path, moved=errors)
     rec = _model(depth=0.0)
-    tight, _ = georeference(rec, g, CONTROL, CHECK, max_error=10.0)
+    tight, _ = georeference(rec, g, CONTROL, CHECK, max_error=10.0, std_xy=0.01, std_z=0.1)
     assert tight["control_rmse_xy"] > 0.1  # the images do not follow the control's errors
     assert "times --gcp-std-xy 0.01" in tight["warning"]
     # the command line says it on stderr, with --json too (stdout is the record)
@@ -227,7 +227,8 @@ def test_metre_good_control_under_a_centimetre_prior_gets_the_warning_and_a_fitt
     for extra in ([], ["--json"]):
         capsys.readouterr()
         assert main(["georeference", str(tmp_path / "model"), str(tmp_path / "gcp_list.txt"), "--check",
-                     ",".join(CHECK), "--geo-max-error", "10", "--out", str(tmp_path / "geo")] + extra) == 0
+                     ",".join(CHECK), "--geo-max-error", "10", "--gcp-std-xy", "0.01", "--gcp-std-z", "0.1",
+                     "--out", str(tmp_path / "geo")] + extra) == 0
         err = capsys.readouterr().err
         assert err == f"tiepoint: warning: {tight['warning']}\n"
     fitting, _ = georeference(rec, g, CONTROL, CHECK, max_error=10.0, std_xy=1.0, std_z=1.0)
@@ -236,6 +237,14 @@ def test_metre_good_control_under_a_centimetre_prior_gets_the_warning_and_a_fitt
     assert "warning" not in georeference(rec, g, CONTROL, CHECK, max_error=10.0, mode="similarity")[0]
     exact, _ = georeference(rec, _gcp_file(tmp_path), CONTROL, CHECK)
     assert "warning" not in exact
+    # issue 27, item 8: by default the control's accuracy is estimated from the data (its a posteriori standard
+    # deviation, iterated until it settles): about the metre it is good to, and check points as good as that prior's
+    estimated, _ = georeference(rec, g, CONTROL, CHECK, max_error=10.0)
+    std = estimated["control_std"]
+    assert std["estimated"] and std["settled"] and 0.4 < std["xy"] < 2.5 and "warning" not in estimated
+    assert estimated["rmse_xy"] < 1.2 * fitting["rmse_xy"] and estimated["bundle"]["std_xy"] == std["xy"]
+    assert georeference(rec, g, CONTROL, CHECK, max_error=10.0, std_xy=0.5, std_z=0.5)[0]["control_std"] == {
+        "xy": 0.5, "z": 0.5, "estimated": False, "adjustments": 1, "settled": True, "history": [[0.5, 0.5]]}
 
 
 # ------------------------------------------------------------------------------ GPS

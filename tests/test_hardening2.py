@@ -224,3 +224,161 @@ def test_tune_into_its_own_images_folder_leaves_nothing_there(tmp_path, capsys):
     assert sorted(p.name for p in src.iterdir()) == before  # no .lock left in the images folder
     assert main(["tune", str(src), str(tmp_path)]) == 2  # the workspace above the images, as compare refuses it
     assert "inside the workspace" in _err_lines(capsys)[-1]
+
+
+# ------------------------------------------------ 4, 5, 7, 10: degrees for metres, absurd numbers
+
+
+def _gcp(tmp_path, head, rows):
+    p = tmp_path / "gcp_list.txt"
+    p.write_text(head + "\n" + "\n".join("\t".join(str(x) for x in r) for r in rows) + "\n")
+    return p
+
+
+@pytest.mark.parametrize("head, says", [("EPSG:4326", r"geographic \(degrees\)"), ("+proj=geocent +datum=WGS84", "geocentric"),
+                                        ("+proj=longlat +datum=WGS84", r"geographic \(degrees\)")])
+def test_control_in_degrees_is_refused(tmp_path, head, says):
+    from tiepoint.geo.gcp import GcpError, parse_gcp
+
+    p = _gcp(tmp_path, head, [(-119.8, 34.4, 0, 10, 10, "a.jpg", "g1")])
+    with pytest.raises(GcpError, match=says):
+        parse_gcp(p)
+    assert main(["georeference", str(tmp_path), str(p), "--out", str(tmp_path / "o")]) == 2
+
+
+def test_crs_in_degrees_is_refused_when_parsed(tmp_path, capsys):
+    src = _photos(tmp_path / "in")
+    for argv in (["compare", str(src), str(tmp_path / "ws"), "--crs", "EPSG:4326"],
+                 ["georeference", str(tmp_path), "--images", str(src), "--crs", "+proj=geocent"]):
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        assert e.value.code == 2
+        err = capsys.readouterr().err.splitlines()
+        assert "--crs" in err[-1] and ("geographic" in err[-1] or "geocentric" in err[-1])
+    assert not (tmp_path / "ws").exists()
+
+
+def test_absurd_gps_altitude_is_refused_like_an_absurd_latitude(tmp_path):
+    from tiepoint.geo.gps import GpsError, read_gps
+
+    def photo(alt):
+        ex = Image.Exif()
+        gps = ex.get_ifd(0x8825)
+        gps.update({1: "N", 2: (47.0, 30.0, 0.0), 3: "E", 4: (9.0, 0.0, 0.0), 5: b"\x00", 6: alt})
+        p = tmp_path / f"alt{alt}.jpg"
+        Image.new("RGB", (32, 32)).save(p, exif=ex)
+        return p
+
+    assert read_gps(photo(612.5)).alt == pytest.approx(612.5)
+    for alt in (1e9, 25_000.0):
+        with pytest.raises(GpsError, match="altitude .* is not on or above the Earth"):
+            read_gps(photo(alt))
+
+
+def test_one_target_under_two_names_is_refused(tmp_path):
+    from tiepoint.geo.gcp import GcpError, parse_gcp
+
+    rows = [(500000, 4000000, 10, 10, 10, "a.jpg", "g1"), (500000, 4000000, 10, 20, 20, "b.jpg", "g2")]
+    with pytest.raises(GcpError, match=r"gcp_list.txt:3: target g2 has the coordinates of g1 \(line 2\)"):
+        parse_gcp(_gcp(tmp_path, "WGS84 UTM 32N", rows))
+
+
+def test_absurd_control_coordinates_are_refused(tmp_path):
+    from tiepoint.geo.gcp import GcpError, parse_gcp
+
+    with pytest.raises(GcpError, match="beyond any survey"):
+        parse_gcp(_gcp(tmp_path, "WGS84 UTM 32N", [(9e299, 4000000, 10, 10, 10, "a.jpg", "g1")]))
+
+
+def test_a_huge_control_file_is_answered_in_linear_time(tmp_path):
+    """Issue 27, item 10: 32,000 lines took 14 s (quadratic), 744,000 never
+    ended.  Now 100 targets seen 1,500 times each parse in about a second,
+    and 200,000 targets are refused at the 10,001st."""
+    import random
+    import time
+
+    from tiepoint.geo.gcp import GcpError, parse_gcp, split_targets
+
+    rng = random.Random(0)
+    rows = [(500000 + t * 7.0, 4000000 + t * 3.0, 0.0, rng.random() * 4000, rng.random() * 3000, f"I{i:04d}.jpg",
+             f"g{t:03d}") for t in range(100) for i in range(1500)]
+    t0 = time.perf_counter()
+    g = parse_gcp(_gcp(tmp_path, "WGS84 UTM 32N", rows))
+    assert len(g.targets) == 100 and sum(len(t.observations) for t in g.targets.values()) == 150_000
+    assert len(split_targets(g.targets, None, "spread")[1]) == 50
+    assert time.perf_counter() - t0 < 20
+    many = [(500000 + i * 0.5, 4000000, 0.0, 10, 10, "a.jpg") for i in range(200_000)]
+    t0 = time.perf_counter()
+    with pytest.raises(GcpError, match="more than 10,000 targets"):
+        parse_gcp(_gcp(tmp_path, "WGS84 UTM 32N", many))
+    assert time.perf_counter() - t0 < 20
+
+
+def test_the_split_of_many_targets_is_that_of_the_definition():
+    """The farthest-point order (``spread``) kept up to date in one pass
+    gives the split the definition does (recomputed in full, as before)."""
+    from tiepoint.geo.gcp import Target, split_targets
+
+    rng = np.random.default_rng(5)
+    targets = {f"t{i:02d}": Target(f"t{i:02d}", np.r_[rng.uniform(0, 100, 2), 0.0]) for i in range(23)}
+    names = sorted(targets)
+    order = list(np.random.default_rng(0).permutation(names))
+    xy = {n: targets[n].xyz[:2] for n in names}
+    c = np.mean([xy[n] for n in names], axis=0)
+    fps = [max(order, key=lambda n: float(np.linalg.norm(xy[n] - c)))]
+    while len(fps) < len(names):
+        rest = [n for n in order if n not in fps]
+        fps.append(max(rest, key=lambda n: min(float(np.linalg.norm(xy[n] - xy[m])) for m in fps)))
+    assert split_targets(targets, None, "spread", seed=0)[1] == sorted(fps[1::2][:11])
+
+
+def test_images_of_two_sizes_are_refused_naming_the_option(tmp_path, capsys):
+    """Issue 27, item 13: 'its database holds 2 of the 8 images', no cause given."""
+    src = _photos(tmp_path / "in", n=4)
+    Image.open(src / "0.JPG").resize((80, 60)).save(src / "0.JPG", quality=90)
+    assert main(["compare", str(src), str(tmp_path / "ws"), "--methods", "", "--no-control", "--no-report"]) == 2
+    (line,) = _err_lines(capsys)
+    assert "images of 2 sizes (96x64: 3 (1.JPG ...), 80x60: 1 (0.JPG))" in line and "--camera-per-image" in line
+    assert not (tmp_path / "ws" / "variants").exists()
+
+
+def test_a_pool_worker_ended_by_sigterm_prints_no_native_stack_trace(tmp_path):
+    """Issue 27, item 11: a full disk during tune ended in 40 lines of
+    native stack dumps (COLMAP's glog answers the SIGTERM a broken pool
+    sends its workers) before the one clean line."""
+    code = """
+import os, signal, time
+from tiepoint.runtime import process_pool
+def f(x):
+    time.sleep(60)
+if __name__ == "__main__":
+    with process_pool(2, colmap_log=2) as pool:
+        futs = [pool.submit(f, i) for i in range(2)]
+        time.sleep(5)
+        for pid in list(pool._processes):
+            os.kill(pid, signal.SIGTERM)
+        try:
+            futs[0].result()
+        except Exception as e:
+            print(type(e).__name__)
+"""
+    script = tmp_path / "kill.py"
+    script.write_text(code)
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert r.stdout.strip() == "BrokenProcessPool" and "***" not in r.stderr and "stack trace" not in r.stderr
+
+
+def test_a_full_disk_is_said_so_in_one_line(tmp_path, capsys):
+    """A tune on a disk with no room: one line that says the disk is full
+    (was: a traceback, 'look finished, but its database is incomplete')."""
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(mnt)], capture_output=True).returncode:
+        pytest.skip("a small disk needs mount (root) to make")
+    try:
+        src = _photos(tmp_path / "in", n=3)
+        assert main(["tune", str(src), str(mnt / "ws")]) == 1
+        (line,) = _err_lines(capsys)
+        assert "the disk is full" in line and "MB free" in line
+    finally:
+        subprocess.run(["umount", str(mnt)], capture_output=True)

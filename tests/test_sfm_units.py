@@ -96,10 +96,11 @@ def _small_model(folder):
 ])
 def test_a_model_file_cut_short_is_named_and_never_handed_to_colmap(tmp_path, name, cut, why):
     from tiepoint.io.colmap_arrays import model_problem
-    from tiepoint.sfm.reconstruct import load_models
+    from tiepoint.sfm.reconstruct import load_models, read_model
 
     model = _small_model(tmp_path / "sparse" / "0")
-    assert model_problem(model) is None and load_models(tmp_path / "sparse")[0].num_points3D() == 3
+    # (three points: read whole, though the floor of a model, is_model, leaves it out of load_models' list)
+    assert model_problem(model) is None and read_model(model).num_points3D() == 3
     f = model / name
     f.write_bytes(cut(f.read_bytes()))
     assert model_problem(model).startswith(f"{f}: {why}")
@@ -154,3 +155,52 @@ def test_spatial_neighbours_from_the_k_d_tree_are_those_of_every_distance():
     # the corner's four: two at 10 m, one at 14.1 m, and of the two at 20 m the first by name (G002, not G018)
     assert [p for p in spatial(grid, 4) if p[0] == "G000"] == [("G000", "G001"), ("G000", "G002"), ("G000", "G009"),
                                                               ("G000", "G010")]
+
+
+def _seeing(names: list[str], points: int) -> pycolmap.Reconstruction:
+    """A model registering the images ``names`` (their ids in the order
+    given), every image seeing each of ``points`` 3D points."""
+    rec = pycolmap.Reconstruction()
+    cam = pycolmap.Camera.create(1, pycolmap.CameraModelId.SIMPLE_PINHOLE, 100.0, 100, 100)
+    rec.add_camera_with_trivial_rig(cam)
+    for i, n in enumerate(names, 1):
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=n, camera_id=1, image_id=i),
+                                         pycolmap.Rigid3d(pycolmap.Rotation3d(np.eye(3)), np.array([float(i), 0, 0])))
+    for k in range(points):
+        track = pycolmap.Track()
+        for i in range(1, len(names) + 1):
+            im = rec.image(i)
+            im.points2D.append(pycolmap.Point2D(np.array([10.0 + k, 50.0])))
+            track.add_element(i, len(im.points2D) - 1)
+        rec.add_point3D(np.array([k * 0.1, 0.0, 5.0]), track)
+    return rec
+
+
+def test_a_degenerate_fit_is_not_a_model_and_the_largest_is_what_it_reconstructs():
+    """Issue 27, item 6: four images over three points (reprojection 0) was
+    taken as the largest model over a pair with 118 points."""
+    from tiepoint.sfm.reconstruct import is_model, largest_first
+
+    degenerate, pair = _seeing(["a", "b", "c", "d"], 3), _seeing(["e", "f"], 118)
+    assert not is_model(degenerate) and is_model(pair)
+    assert not is_model(_seeing(["a", "b", "c"], 9))  # fewer than 10 points
+    assert not is_model(_seeing(list("abcdefgh"), 15)) and is_model(_seeing(list("abcdefgh"), 16))  # 2 per image
+    assert [m.num_points3D() for m in largest_first([degenerate, pair])] == [118]
+    big = _seeing(list("ghijk"), 40)
+    assert [m.num_points3D() for m in largest_first([pair, big])] == [40, 118]  # more images first
+
+
+def test_registration_in_a_sample_is_counted_per_patch():
+    """Issue 26, item 3: separate patches may give a model each, but two
+    models inside one patch are a split: per patch, only the images of its
+    largest model count."""
+    from tiepoint.sfm.reconstruct import patch_registration
+
+    patches = [["a", "b", "c", "d", "e", "f"], ["g", "h", "i", "j"]]
+    split = [_seeing(["a", "b", "c"], 30), _seeing(["d", "e", "f"], 40), _seeing(["g", "h", "i", "j"], 50)]
+    reg, pts, obs = patch_registration(split, patches)
+    assert reg == {"d", "e", "f", "g", "h", "i", "j"}  # patch 1: the model with more points of two equal ones
+    assert pts == 90 and obs == 40 * 3 + 50 * 4
+    whole = [_seeing(list("abcdefghij"), 25)]  # one model across both patches counts in each
+    assert patch_registration(whole, patches)[0] == set("abcdefghij") and patch_registration(whole, patches)[1] == 25
+    assert patch_registration([_seeing(["a", "b", "c", "d"], 3)], patches) == (set(), 0, 0)  # degenerate: nothing

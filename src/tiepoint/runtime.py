@@ -299,10 +299,16 @@ def pool_size(jobs: int, work: int, per_worker: int = 0) -> int:
 
 
 def _start_worker(level: int | None, initializer, initargs: tuple) -> None:
-    die_with_starter()
-    if level is not None:
-        import pycolmap
+    """A pool's worker: dies with its starter, logs COLMAP at ``level``, and
+    ends quietly when the pool ends it: COLMAP's logging library (glog)
+    answers SIGTERM with a page of native stack trace, which a pool sends
+    its workers when one of them died; the run says in one line what
+    happened instead."""
+    import pycolmap
 
+    die_with_starter()
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # after pycolmap's import, which installs glog's handler
+    if level is not None:
         pycolmap.logging.minloglevel = level
     if initializer is not None:
         initializer(*initargs)

@@ -55,6 +55,7 @@ def add(sub) -> None:
     c.add_argument("--reference-images", help="a reference set with the same file names (e.g. normal-light twins)")
     c.add_argument("--reference-model", help="a COLMAP model to measure camera pose errors against")
     add_fields(c, ExperimentOptions)
+    c.set_defaults(repeats=None)  # 1, or with --auto the finalists' AUTO_REPEATS (their verdict has its spread)
     add_geo_options(c)
     c.add_argument("--no-report", action="store_true", help="skip report.html")
     c.add_argument("--dense", action="store_true", help="a dense cloud and Poisson mesh of every variant")
@@ -120,6 +121,12 @@ def run_compare(args: argparse.Namespace) -> int:
     command_line = " ".join(["tiepoint"] + sys.argv[1:])
     try:
         opts = experiment_options(args)
+        if args.auto and args.repeats is None:
+            from dataclasses import replace
+
+            from ..experiment.tune import AUTO_REPEATS
+
+            opts = replace(opts, repeats=AUTO_REPEATS)
         if args.auto:
             auto_compare(args.images, args.workspace, opts, tune_options(args, opts.sfm), args.top, command_line)
         else:

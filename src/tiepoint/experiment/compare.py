@@ -37,7 +37,7 @@ import pycolmap
 
 from .. import __version__
 from ..geo.georeference import control_disagrees
-from ..io.files import write_atomic, write_json
+from ..io.files import room_problem, write_atomic, write_json
 from ..runtime import FolderInUse, dask_client, pool_size, process_pool
 from ..sfm import reconstruct as R
 from ..sfm.ledger import StageError, StageRun
@@ -51,6 +51,8 @@ from .workspace import Workspace
 
 #: the memory a process reconstructing one variant may take, for :func:`~tiepoint.runtime.pool_size`
 VARIANT_MEMORY = 1 << 30
+#: the least free room a compare starts with (its databases and models alone take tens of MB)
+MIN_FREE = 256 << 20
 
 
 class Experiment:
@@ -99,6 +101,9 @@ class Experiment:
         the workspace's lock (a second run at once is refused); ``annotate``
         may add to the results before they are written."""
         self.ws.root.mkdir(parents=True, exist_ok=True)
+        full = room_problem(self.ws.root, MIN_FREE)
+        if full:
+            raise WorkFailed(f"{self.ws.root}: {full}")
         try:
             lock = self.ws.lock().acquire()
         except FolderInUse as e:
@@ -135,6 +140,7 @@ class Experiment:
         if doc["timing"]["colmap_seconds"] == 0.0 and doc["timing"]["dense_seconds"] == 0.0 \
                 and doc["timing"]["georeference_seconds"] == 0.0:  # nothing computed now: keep the timing of the
             doc["timing"] = self._timing_before(doc["timing"])  # run that did it
+        doc["verdict"] = doc["summary"]["verdict"]
         if annotate is not None:
             annotate(doc)
         write_json(self.ws.results, doc)
@@ -385,8 +391,8 @@ def _aggregate_accuracy(repeats: list[dict[str, Any]], out: dict[str, Any], spre
             out["accuracy"][k] = float(np.mean(vals)) if vals else math.nan
             spread[k] = float(np.std(vals)) if vals else math.nan
         out["accuracy"].pop("warning", None)  # said again of the means the table shows, not of one repeat
-        prior = accs[0].get("bundle")  # bundle mode: the priors every repeat had
-        if prior:
+        prior = accs[0].get("bundle")  # bundle mode: the priors every repeat had (fixed: estimated ones fit)
+        if prior and not (accs[0].get("control_std") or {}).get("estimated"):
             warning = control_disagrees(out["accuracy"]["control_rmse_xy"], out["accuracy"]["control_rmse_z"],
                                         prior["std_xy"], prior["std_z"])
             if warning:

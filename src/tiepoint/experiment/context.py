@@ -36,6 +36,20 @@ def refuse_raw(folder: Path, names: list[str]) -> None:
             f"and compare the TIFFs")
 
 
+def refuse_sizes(images: Path, names: list[str]) -> None:
+    """One camera for all images needs one size: COLMAP leaves the others
+    out of the database (it held "2 of the 8 images", and said nothing
+    more).  Refused before any work, naming the sizes and the option."""
+    from ..io.images import image_sizes
+
+    sizes = image_sizes(images, names)
+    if len(sizes) > 1:
+        said = ", ".join(f"{w}x{h}: {len(ns)} ({ns[0]}{' ...' if len(ns) > 1 else ''})"
+                         for (w, h), ns in sorted(sizes.items(), key=lambda kv: -len(kv[1])))
+        raise ExperimentError(f"{images}: images of {len(sizes)} sizes ({said}); one camera for all (the default) "
+                              "takes images of one size: pass --camera-per-image, or compare each size apart")
+
+
 def refuse_overlap(images: Path, workspace: Path) -> None:
     """The workspace may not lie inside the images folder (a second run
     would read its own enhanced images as inputs), nor the images inside
@@ -88,6 +102,8 @@ class StageContext:
             refuse_raw(opts.reference_images, [p.name for p in list_images(opts.reference_images)])
         if len(names) < 2:
             raise ExperimentError(f"{images}: needs at least two images, found {len(names)}")
+        if opts.sfm.single_camera:
+            refuse_sizes(images, names)
         if opts.reference_model and not Path(opts.reference_model).is_dir():
             raise ExperimentError(f"{opts.reference_model}: not a COLMAP model folder")
         try:
@@ -130,6 +146,14 @@ class StageContext:
 
     def seeds(self) -> list[int]:
         return [self.opts.sfm.seed + i for i in range(self.opts.repeats)]
+
+    def registered(self, models: list[pycolmap.Reconstruction]) -> int:
+        """The images the models register as this experiment counts them:
+        the largest model's, or per patch of ``tune``'s sample
+        (:func:`~tiepoint.sfm.reconstruct.patch_registration`)."""
+        if self.opts.patches:
+            return len(R.patch_registration(models, self.opts.patches)[0])
+        return models[0].num_reg_images() if models else 0
 
     def geo_options(self) -> GeoOptions:
         o = self.opts

@@ -40,7 +40,8 @@ class ExperimentOptions:
     thresholds: list[float] = field(default_factory=lambda: list(DEFAULT_SWEEP))
     reference_images: Path | None = None
     reference_model: Path | None = None
-    repeats: int = option(1, "mapping runs per variant with seeds seed..seed+N-1", valid=Range(1, 1000))
+    repeats: int = option(1, "mapping runs per variant with seeds seed..seed+N-1 (default 1; with --auto 3, so that "
+                          "the verdict has its spread)", valid=Range(1, 1000))
     colours: str = option("original", "point colours of enhanced variants: from the original images or the enhanced "
                           "ones", choices=("original", "enhanced"))
     jpeg_quality: int = 95
@@ -50,8 +51,9 @@ class ExperimentOptions:
     check_auto: str = "corners"  # or "spread"
     geo_max_error: float | None = None  # robust fit threshold in the file's units (metres for GPS)
     gcp_mode: str = "bundle"  # control in the bundle adjustment, or "similarity": one similarity fit
-    gcp_std_xy: float = 0.01  # prior standard deviations of the surveyed coordinates (bundle mode)
-    gcp_std_z: float = 0.1
+    #: prior standard deviations of the surveyed coordinates (bundle mode), held fixed; None: estimated from the data
+    gcp_std_xy: float | None = None
+    gcp_std_z: float | None = None
     crs: str | None = None  # GPS georeferencing: the frame (default: the images' UTM zone)
     sfm: R.SfmOptions = field(default_factory=R.SfmOptions)
     dense: DenseOptions | None = None  # a dense cloud and mesh of each variant's first model
@@ -62,6 +64,8 @@ class ExperimentOptions:
     quality: bool = True  # the image quality metrics of every variant
     scheduler: str | None = None  # a Dask scheduler address: stages as tasks on its cluster (same results)
     georeference: bool = True  # to the control points, or else to the images' EXIF GPS where they have it
+    #: tune's sample: its patches of overlapping images, registration is counted per patch (what the log says)
+    patches: list[list[str]] | None = None
 
     @classmethod
     def fromdict(cls, d: dict[str, Any]) -> "ExperimentOptions":
@@ -78,12 +82,24 @@ class ExperimentOptions:
     def __post_init__(self) -> None:
         if self.repeats < 1:
             raise ValueError("repeats must be at least 1")
+        if self.sfm.seed + self.repeats - 1 > 2**32 - 1:
+            raise ValueError(f"--seed {self.sfm.seed} with --repeats {self.repeats}: the mapping seeds would pass "
+                             f"{2**32 - 1}, the largest COLMAP takes")
         if self.check_auto not in ("corners", "spread"):
             raise ValueError("check_auto must be 'corners' or 'spread'")
         if self.gcp_mode not in GCP_MODES:
             raise ValueError(f"gcp_mode must be one of {', '.join(GCP_MODES)}")
-        if not (self.gcp_std_xy > 0 and self.gcp_std_z > 0):
-            raise ValueError("the control standard deviations must be positive")
+        if any(s is not None and not (1e-6 <= s <= 1e6) for s in (self.gcp_std_xy, self.gcp_std_z)):
+            raise ValueError("the control standard deviations must be from 1e-6 to 1e6 in the file's units")
+        if self.crs:
+            from ..geo.gcp import projected_crs
+
+            projected_crs(self.crs)
+        bad = [t for t in self.thresholds if not (isinstance(t, (int, float)) and 0 < t < 1)]
+        if bad:
+            raise ValueError(f"SIFT thresholds of the sweep must be between 0 and 1, not {bad[0]!r}")
+        if len(set(self.methods)) != len(self.methods):
+            raise ValueError(f"--methods names {next(m for m in self.methods if self.methods.count(m) > 1)} twice")
         if self.colours not in ("original", "enhanced"):
             raise ValueError("colours must be 'original' or 'enhanced'")
         for m in self.methods:

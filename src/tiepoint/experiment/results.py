@@ -201,19 +201,14 @@ def summarise(results: list[dict[str, Any]], control: str | None) -> dict[str, A
     enh = [r for r in results if r["kind"] == "enhanced"]
     ctrl = next((r for r in results if r["name"] == control), None)
     n = number
+    v = verdict(results, control)
     if enh:
         best = max(enh, key=rank_key)
         lines.append(f"Best enhancement: {best['name']} registers {n(best['registered'])} of {n(best['images'])} "
                      f"images with {n(best['points3D'])} points, against {n(orig['registered'])} with "
                      f"{n(orig['points3D'])} for the original images.")
-        if ctrl is not None:
-            if control_holds(results, control):
-                lines.append(f"The threshold control ({ctrl['name']}: the original images with a lower SIFT "
-                             f"threshold) did as well or better: {n(ctrl['registered'])} images, "
-                             f"{n(ctrl['points3D'])} points. On this set the enhancement does not earn its keep.")
-            else:
-                lines.append(f"The threshold control ({ctrl['name']}) registers {n(ctrl['registered'])} images with "
-                             f"{n(ctrl['points3D'])} points: the enhancement beats it.")
+        if ctrl is not None and v is not None:
+            lines.append(verdict_text(v, ctrl))
         if "dense_points" in best:
             top = max(enh, key=lambda r: r.get("dense_points", 0))
             text = f"Dense cloud: {top['name']} {n(top['dense_points'])} points, the original images " \
@@ -221,7 +216,64 @@ def summarise(results: list[dict[str, Any]], control: str | None) -> dict[str, A
             if ctrl is not None and "dense_points" in ctrl:
                 text += f", the control {n(ctrl['dense_points'])}"
             lines.append(text + ".")
-    return {"winners": wins, "text": " ".join(lines)}
+    return {"winners": wins, "text": " ".join(lines), "verdict": v}
+
+
+def _per_seed(r: dict[str, Any], key: str) -> list[float]:
+    """A variant's measure for each of its mapping seeds (its mean where the
+    repeats are not recorded)."""
+    vals = [x.get(key) for x in r.get("repeats") or [] if isinstance(x, dict)]
+    vals = [float(x) for x in vals if finite(x)]
+    return vals or ([float(r[key])] if finite(r.get(key)) else [])
+
+
+def verdict(results: list[dict[str, Any]], control: str | None) -> dict[str, Any] | None:
+    """Whether the best enhancement beats the threshold control, and how
+    sure that is: on the deciding measure (registered images where the two
+    register a different number, else 3D points), ``margin_pct``, the lead
+    of the ``winner`` over the other (``against``) in % of the other's, and
+    ``spread_pct``, the most either moved between its mapping seeds (the
+    range of its ``seeds`` runs, in % of the same), and ``decided``: the
+    lead is larger than that spread.  With one seed there is no spread:
+    ``spread_pct`` and ``decided`` are None, and the verdict is from one
+    seed.  None without an enhancement or a control."""
+    enh = [r for r in results if r["kind"] == "enhanced"]
+    ctrl = next((r for r in results if r["name"] == control), None)
+    if not enh or ctrl is None:
+        return None
+    best = max(enh, key=rank_key)
+    measure = "registered" if best["registered"] != ctrl["registered"] else "points3D"
+    ahead, behind = (best, ctrl) if rank_key(best) > rank_key(ctrl) else (ctrl, best)
+    seeds = min(len(_per_seed(best, measure)), len(_per_seed(ctrl, measure)))
+    base = float(behind[measure])
+    margin = 100.0 * (float(ahead[measure]) - base) / base if base > 0 else (math.inf if ahead[measure] else 0.0)
+    spread = None
+    if seeds > 1 and base > 0:
+        spread = 100.0 * max(max(v) - min(v) for v in (_per_seed(best, measure), _per_seed(ctrl, measure))) / base
+    return {"winner": ahead["name"], "against": behind["name"], "measure": measure, "margin_pct": margin,
+            "spread_pct": spread, "seeds": seeds, "decided": None if spread is None else bool(margin > spread),
+            "enhancement": best["name"], "control": ctrl["name"]}
+
+
+def verdict_text(v: dict[str, Any], ctrl: dict[str, Any]) -> str:
+    """The verdict in words: who beats whom by how much, against the
+    seed-to-seed spread, or a tie where the lead is within it."""
+    n = number
+    what = "registered images" if v["measure"] == "registered" else "3D points"
+    margin = "∞" if not finite(v["margin_pct"]) else f"{v['margin_pct']:+.1f} %"
+    if v["spread_pct"] is None:
+        how = f"by {margin} on {what}, from one seed (run with --repeats 3 to see whether it holds)"
+    else:
+        how = f"by {margin} on {what} (spread {v['spread_pct']:.1f} %, {v['seeds']} seeds)"
+    said = f"The threshold control ({ctrl['name']}: the original images with a lower SIFT threshold)"
+    if v["decided"] is False:
+        return (f"{said} registers {n(ctrl['registered'])} images with {n(ctrl['points3D'])} points: the enhancement "
+                f"ties with it ({v['winner']} leads {how[3:]}, within the spread of the mapping seeds).")
+    if v["winner"] == v["enhancement"]:
+        return (f"{said} registers {n(ctrl['registered'])} images with {n(ctrl['points3D'])} points: the enhancement "
+                f"beats it {how}.")
+    return (f"{said} did as well or better: {n(ctrl['registered'])} images, {n(ctrl['points3D'])} points, ahead "
+            f"{how}. On this set the enhancement does not earn its keep.")
 
 
 def _label(r: dict[str, Any]) -> str:

@@ -204,8 +204,8 @@ def mapping(ctx: StageContext, spec: VariantSpec, seed: int, deps: Deps) -> Stag
         else:
             v.ply(seed).unlink(missing_ok=True)
         ctx.log(f"  {spec.name}: seed {seed}: {mapper} mapping, {len(models)} model(s), "
-                f"{models[0].num_reg_images() if models else 0}/{len(names)} registered, "
-                f"{models[0].num_points3D() if models else 0} points")
+                f"{ctx.registered(models)}/{len(names)} registered, {models[0].num_points3D() if models else 0} "
+                "points")
         return {"models": _model_sizes(models), "mapper": mapper}
 
     return run_stage(v, f"map-{seed}", key, check, work, ctx.log, spec.name)

@@ -51,7 +51,7 @@ import numpy as np
 import pycolmap
 
 from .. import __version__
-from ..io.files import fingerprint, write_json
+from ..io.files import fingerprint, room_problem, write_json
 from ..methods.registry import Range
 from ..options import option
 from ..io.images import long_side
@@ -69,6 +69,10 @@ from .results import TUNE_GATE
 from .workspace import Workspace
 
 SWEEP = (0.004, 0.002, 0.001)
+#: the mapping seeds of compare --auto's finalists (the choice, the control, the original) unless --repeats says
+AUTO_REPEATS = 3
+#: the least free room a tune or a compare starts with (their databases and models alone take tens of MB)
+MIN_FREE = 256 << 20
 TUNE_VERSION = 6  # bump when the sample or the score would change
 #: the smallest size (longest side, px) the sample's features are taken at by default
 SAMPLE_IMAGE_FLOOR = 256
@@ -313,28 +317,6 @@ def measure(ws: Workspace, name: str, seed: int, sample: Sample, mapped: bool = 
             "inliers_per_pair": f.matches / max(f.verified_pairs, 1), **out}
 
 
-def patch_registration(models: list[pycolmap.Reconstruction], patches: list[list[str]]) -> tuple[set[str], int, int]:
-    """What a sample's models register as a user counts it: in each patch,
-    the images of the one model that holds most of them (most 3D points
-    where two hold as many), models that are degenerate fits left out
-    (:func:`~tiepoint.sfm.reconstruct.is_model`); two models inside one
-    patch are a split, not a registration.  The images so registered, and
-    the 3D points and observations of the models that counted."""
-    real = [m for m in models if R.is_model(m)]
-    regs = [{m.image(i).name for i in m.reg_image_ids()} for m in real]
-    registered: set[str] = set()
-    counted: set[int] = set()
-    for patch in patches:
-        scored = [(len(regs[k] & set(patch)), real[k].num_points3D(), -k) for k in range(len(real))]
-        if not scored or max(scored)[0] == 0:
-            continue
-        k = -max(scored)[2]
-        registered |= regs[k] & set(patch)
-        counted.add(k)
-    return (registered, sum(real[k].num_points3D() for k in counted),
-            sum(real[k].compute_num_observations() for k in counted))
-
-
 def sample_measures(ws: Workspace, name: str, seed: int, sample: Sample) -> dict[str, Any]:
     """Every measure a sample's run of a candidate gives, for studying the
     score (benchmarks/tune_study.py): per sample image its keypoints and,
@@ -347,7 +329,7 @@ def sample_measures(ws: Workspace, name: str, seed: int, sample: Sample) -> dict
     n = max(len(sample.images), 1)
     m = R.match_stats(v.database, sample.images)
     models = R.load_models(v.sparse(seed)) if v.sparse(seed).is_dir() else []
-    reg, pts, obs = patch_registration(models, sample.patches)
+    reg, pts, obs = R.patch_registration(models, sample.patches)
     anyreg = {mm.image(i).name for mm in models for i in mm.reg_image_ids()}
     return {"keypoints": sample_keypoints(f.keypoints_per_image, sample.images),
             "inliers": m["inliers"] / n, "matched": m["matched"] / n, "tracks": m["tracks"] / n,
@@ -659,9 +641,20 @@ def tune(images: str | Path, workspace: str | Path, opts: TuneOptions | None = N
         raise ExperimentError(f"{images}: not a folder of images")
     refuse_overlap(images, ws.root)  # before the workspace (and its lock) is made
     ws.root.mkdir(parents=True, exist_ok=True)
+    full = room_problem(ws.root, MIN_FREE)
+    if full:
+        raise WorkFailed(f"{ws.root}: {full}")
+    try:
+        return _tune(images, ws, opts, log, t0)
+    except StageError as e:  # a stage of the workspace (the look) that failed
+        raise WorkFailed(str(e)) from None
+
+
+def _tune(images: Path, ws: Workspace, opts: TuneOptions, log: Callable[[str], None], t0: float) -> dict[str, Any]:
     with ws.lock(), SampleRuns(images, ws, opts, log) as runs:  # its processes start while the sample is chosen
         ws.claim()
         probe = StageContext.open(images, ws.tune, ExperimentOptions(methods=[], thresholds=[], sfm=opts.sfm), log)
+        before = _earlier_answer(ws)
         # tune.json is the answer of the last tune that finished: not of this one until it does
         ws.tune_json.unlink(missing_ok=True)
         drawn = draw_sample(probe, ws, opts, log)
@@ -687,8 +680,39 @@ def tune(images: str | Path, workspace: str | Path, opts: TuneOptions | None = N
                         "not dense points or georeferencing accuracy",
             "seconds": time.perf_counter() - t0,
         }
+        _kept_time(doc, before, runs.ran)
         write_json(ws.tune_json, doc)
     return doc
+
+
+def _earlier_answer(ws: Workspace) -> dict[str, Any] | None:
+    """The tune.json an earlier tune left (None where there is none that reads)."""
+    import json
+
+    try:
+        doc = json.loads(ws.tune_json.read_text())
+        return doc if isinstance(doc, dict) else None
+    except (OSError, ValueError):
+        return None
+
+
+def _kept_time(doc: dict[str, Any], before: dict[str, Any] | None, ran: float) -> None:
+    """A tune that computed nothing (every sample stage up to date) answers
+    with the time of the run that did: its ``seconds`` and ``stage_seconds``
+    where it was the same tune (version, options, sample), this run's time
+    as ``resume_seconds``."""
+    import json
+
+    from ..io.files import strict_json
+
+    now = json.loads(json.dumps(strict_json({k: doc[k] for k in ("version", "options", "rounds", "sample")})))
+    same = before is not None and all(before.get(k) == now[k] for k in now)
+    if ran == 0.0 and same and isinstance(before.get("seconds"), (int, float)):
+        doc["resume_seconds"] = doc["seconds"]
+        doc["seconds"] = float(before["seconds"])
+        if isinstance(before.get("stage_seconds"), dict):
+            doc["stage_seconds"] = before["stage_seconds"]
+        doc["resumed"] = True
 
 
 class SampleRuns:
@@ -720,6 +744,7 @@ class SampleRuns:
         self.failed: dict[tuple[str, str], StageError] = {}  # the same, failed (spare work: kept until needed)
         self.known: dict[str, Candidate] = {}  # every candidate work was started for
         self.jobs = pool_size(opts.jobs, SAMPLE_TASKS, SAMPLE_MEMORY)
+        self.ran = 0.0  # seconds the sample's stages took in this run (0: every one was up to date)
         self.pool: ProcessPoolExecutor | None = None
         self.ctx: StageContext | None = None  # the sample's, once it is known
 
@@ -743,8 +768,9 @@ class SampleRuns:
     def use(self, opts: TuneOptions, sample: Sample, pairs_file: Path) -> None:
         """The sample, its pairs and the options its runs take."""
         self.opts, self.sample, self.pairs_file = opts, sample, pairs_file
-        eo = ExperimentOptions(names=sample.images, pairs=pairs_file, quality=False, georeference=False,
-                               jobs=1, jpeg_quality=opts.jpeg_quality, sfm=opts.sfm, methods=[], thresholds=[])
+        eo = ExperimentOptions(names=sample.images, pairs=pairs_file, patches=sample.patches, quality=False,
+                               georeference=False, jobs=1, jpeg_quality=opts.jpeg_quality, sfm=opts.sfm, methods=[],
+                               thresholds=[])
         self.ctx = StageContext.open(self.images, self.ws.tune, eo, self.log, inside=self.ws.root)
 
     def _work(self, task: tuple[str, str]) -> tuple:
@@ -770,7 +796,8 @@ class SampleRuns:
             if self.pool is None:
                 if not ready:
                     raise RuntimeError(f"tune: {missing[0]} cannot start")  # a mapping asked before its features
-                self.done[ready[0]] = self._finish(lambda: _sample_stages(*self._work(ready[0])))
+                self.done[ready[0]], ran = self._finish(lambda: _sample_stages(*self._work(ready[0])))
+                self.ran += ran
                 continue
             try:
                 for t in ready[:self.jobs - len(self.flight)]:
@@ -782,7 +809,8 @@ class SampleRuns:
                     if f in finished:
                         del self.flight[t]
                         try:
-                            self.done[t] = f.result()
+                            self.done[t], ran = f.result()
+                            self.ran += ran
                         except StageError as e:  # raised when, and only if, the ranking needs the task
                             self.failed[t] = e
             except BrokenProcessPool:
@@ -850,13 +878,15 @@ FEATURES, MAPPING = ("enhance", "extract"), ("extract", "match", "map")
 SAMPLE_TASKS, SAMPLE_MEMORY = 16, 1 << 30
 
 
-def _sample_stages(ctx: StageContext, spec: VariantSpec, stages: tuple[str, ...]) -> float:
+def _sample_stages(ctx: StageContext, spec: VariantSpec, stages: tuple[str, ...]) -> tuple[float, float]:
     """Stages of one candidate on the sample (:func:`~tiepoint.experiment.stages.plan`'s
     steps of ``stages``: an enhance stage only for an enhancement), each
-    after the one before; their stage seconds, the extraction's counted
-    only where it is not just the record that matching starts from."""
+    after the one before; their stage seconds (the extraction's counted
+    only where it is not just the record that matching starts from), and
+    the seconds spent on them now (0 where all were up to date)."""
     runs = S.run_steps(ctx, spec, S.plan(ctx, spec, only=stages))
-    return sum(r.seconds for k, r in runs.items() if not (k == "extract" and "match" in stages))
+    return (sum(r.seconds for k, r in runs.items() if not (k == "extract" and "match" in stages)),
+            sum(r.ran for r in runs.values()))
 
 
 def full_candidates(doc: dict[str, Any], top: int = 2) -> list[dict[str, Any]]:

@@ -59,9 +59,33 @@ class GcpFile:
 _UTM = re.compile(r"^\s*WGS\s*-?84\s+UTM\s+(\d{1,2})\s*([NS])\s*$", re.I)
 
 
-def parse_projection(text: str) -> str | None:
+#: the most targets a ground control file may hold (a survey's has tens; a file of more is not a survey's)
+MAX_TARGETS = 10_000
+#: the largest coordinate a control point may have, in the file's units (the Earth in metres is 4e7 round)
+MAX_COORDINATE = 1e8
+
+
+def projected_crs(text: str):
+    """A projected CRS in metres (a pyproj CRS) from a PROJ string,
+    ``EPSG:NNNN`` or ``WGS84 UTM 11N``; ValueError for a geographic CRS
+    (degrees), a geocentric one, or one in other units: a DSM in degrees,
+    or a check point error in degrees, would be a wrong number."""
+    import pyproj
+
+    crs = pyproj.CRS.from_wkt(parse_projection(text, projected=False))
+    if not crs.is_projected or crs.axis_info[0].unit_name not in ("metre", "meter"):
+        kind = "geographic (degrees)" if crs.is_geographic else "geocentric" if crs.is_geocentric else "not in metres"
+        raise ValueError(f"{text.strip()!r} is {kind}, not a projected CRS in metres: give it in the survey's UTM "
+                         "zone (EPSG:326NN north, 327NN south), which Tiepoint measures in")
+    return crs
+
+
+def parse_projection(text: str, projected: bool = True) -> str | None:
     """The CRS of a header line as WKT (via pyproj), or None for a local
-    frame the file does not name."""
+    frame the file does not name; with ``projected``, refused unless it is
+    projected in metres (:func:`projected_crs`)."""
+    if projected:
+        return projected_crs(text).to_wkt()
     import pyproj
 
     t = text.strip()
@@ -93,6 +117,8 @@ def parse_gcp(path: str | Path) -> GcpFile:
         raise GcpError(f"{path}:{n0}: {e}") from None
     targets: dict[str, Target] = {}
     unnamed: dict[tuple[float, float, float], str] = {}
+    named_at: dict[tuple[float, float, float], tuple[str, int]] = {}  # a named target's coordinates: name, line
+    first_key: dict[str, tuple[float, float, float]] = {}  # each target's coordinates as first written
     seen: dict[tuple[str, str], Observation] = {}  # (target, image): its first observation
     warnings: list[str] = []
     for n, ln in body[1:]:
@@ -107,6 +133,9 @@ def parse_gcp(path: str | Path) -> GcpFile:
             raise GcpError(f"{path}:{n}: the first five fields must be numbers, got {' '.join(fields[:5])!r}") from None
         if not all(math.isfinite(v) for v in (gx, gy, gz, px, py)):
             raise GcpError(f"{path}:{n}: coordinates must be finite")
+        if max(abs(gx), abs(gy), abs(gz)) > MAX_COORDINATE or max(px, py) > MAX_COORDINATE:
+            raise GcpError(f"{path}:{n}: a coordinate of {max(abs(gx), abs(gy), abs(gz), px, py):.3g} is beyond "
+                           f"any survey's ({MAX_COORDINATE:.0e} at most)")
         if px < 0 or py < 0:
             raise GcpError(f"{path}:{n}: pixel coordinates must not be negative ({px}, {py})")
         image = fields[5]
@@ -117,8 +146,17 @@ def parse_gcp(path: str | Path) -> GcpFile:
             name = unnamed.setdefault(key, f"target{len(unnamed) + 1:02d}")
         t = targets.get(name)
         if t is None:
+            if len(fields) == 7:
+                other = named_at.setdefault(key, (name, n))
+                if other[0] != name:
+                    raise GcpError(f"{path}:{n}: target {name} has the coordinates of {other[0]} (line {other[1]}): "
+                                   "one target under two names would be checked against itself")
+            if len(targets) >= MAX_TARGETS:
+                raise GcpError(f"{path}:{n}: more than {MAX_TARGETS:,} targets; a ground control file of a survey "
+                               "holds tens")
             t = targets[name] = Target(name, np.array(key, float))
-        elif not np.allclose(t.xyz, key, atol=1e-6):
+            first_key[name] = key
+        elif key != first_key[name] and not np.allclose(t.xyz, key, atol=1e-6):
             raise GcpError(f"{path}:{n}: target {name} has other coordinates on an earlier line")
         first = seen.get((name, image))
         if first is not None:
@@ -144,6 +182,9 @@ def split_targets(targets: dict[str, Target], check: list[str] | None = None, au
     alternate along a farthest-point order).
     Ties are broken by a seeded shuffle, so the split is reproducible."""
     names = sorted(targets)
+    if len(names) < 3:
+        raise ValueError(f"{len(names)} target(s) in the ground control ({', '.join(names)}): the fit of a model "
+                         "needs 3 control points")
     if check is not None:
         unknown = [c for c in check if c not in targets]
         if unknown:
@@ -166,19 +207,26 @@ def split_targets(targets: dict[str, Target], check: list[str] | None = None, au
             best = max(quads[q], key=lambda n: dist[n])
             if len(picked) < n_check:
                 picked.append(best)
+        chosen = set(picked)
         for n in sorted(order, key=lambda n: -dist[n]):
             if len(picked) >= n_check:
                 break
-            if n not in picked:
+            if n not in chosen:
                 picked.append(n)
+                chosen.add(n)
     elif auto == "spread":
         # farthest-point order over all targets, then control and check alternate along it,
         # so that both sets cover the block evenly
-        fps = [max(order, key=lambda n: float(np.linalg.norm(xy[n] - c)))]
-        while len(fps) < len(names):
-            rest = [n for n in order if n not in fps]
-            fps.append(max(rest, key=lambda n: min(float(np.linalg.norm(xy[n] - xy[m])) for m in fps)))
-        picked = fps[1::2][:n_check]
+        pts = np.array([xy[n] for n in order], float)
+        first = max(range(len(order)), key=lambda i: float(np.linalg.norm(pts[i] - c)))
+        fps, near = [first], np.linalg.norm(pts - pts[first], axis=1)
+        near[first] = -1.0
+        while len(fps) < len(order):  # the farthest from every one chosen (the first such in order), kept up to date
+            i = int(np.argmax(near))
+            fps.append(i)
+            near = np.minimum(near, np.linalg.norm(pts - pts[i], axis=1))
+            near[fps] = -1.0
+        picked = [order[i] for i in fps[1::2][:n_check]]
     else:
         raise ValueError(f"check-auto must be 'corners' or 'spread', not {auto!r}")
     return [n for n in names if n not in picked], sorted(picked)

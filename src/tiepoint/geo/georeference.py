@@ -61,6 +61,18 @@ def _views(rec: pycolmap.Reconstruction, target: Target):
     return out, missing
 
 
+def _views_of(rec: pycolmap.Reconstruction, target: "ControlTarget"):
+    """The views of a control target (its observations) in the registered
+    images of ``rec``, as :func:`_views` gives them."""
+    out = []
+    for name, x, y in target.views:
+        im = rec.find_image_with_name(name)
+        if im is not None and im.has_pose:
+            out.append((np.asarray(im.cam_from_world().matrix(), float), rec.camera(im.camera_id),
+                        np.array([x, y], float), name))
+    return out
+
+
 def _too_few(target: Target, views, missing) -> str:
     """Why a target has fewer than two usable views: which images it is
     observed in, and what is wrong with each that was not used."""
@@ -217,8 +229,8 @@ MODES = ("bundle", "similarity")
 
 
 def georeference(rec: pycolmap.Reconstruction, gcp: GcpFile, control: list[str], check: list[str],
-                 max_error: float | None = None, seed: int = 0, mode: str = "bundle", std_xy: float = 0.01,
-                 std_z: float = 0.1, flat_z_free: bool = True) -> tuple[dict[str, Any], pycolmap.Reconstruction]:
+                 max_error: float | None = None, seed: int = 0, mode: str = "bundle", std_xy: float | None = None,
+                 std_z: float | None = None, flat_z_free: bool = True) -> tuple[dict[str, Any], pycolmap.Reconstruction]:
     """Fit the model to the control points and measure the check points:
     ``(accuracy record, georeferenced model)``.
 
@@ -245,7 +257,8 @@ def georeference(rec: pycolmap.Reconstruction, gcp: GcpFile, control: list[str],
     if len(ctrl) < 3:
         why = "; ".join(f"{n}: {tri[n].reason}" for n in control if tri[n].xyz is None)
         raise GeoError(f"only {len(ctrl)} of {len(control)} control points could be triangulated "
-                       f"({', '.join(ctrl) or 'none'}), the similarity needs 3: {why}{_names_hint(rec, gcp)}")
+                       f"({', '.join(ctrl) or 'none'}), the similarity needs 3"
+                       + (f": {why}" if why else "") + _names_hint(rec, gcp))
     src = np.array([tri[n].xyz for n in ctrl])
     dst = np.array([gcp.targets[n].xyz for n in ctrl])
     spread = float(np.sqrt(((dst - dst.mean(0)) ** 2).sum(1).mean()))
@@ -261,7 +274,8 @@ def georeference(rec: pycolmap.Reconstruction, gcp: GcpFile, control: list[str],
     if mode == "bundle":
         targets = [ControlTarget(n, gcp.targets[n].xyz - origin, apply_transform(m, tri[n].xyz[None])[0] - origin,
                                  tri[n].views_used) for i, n in enumerate(ctrl) if inliers[i]]
-        out["bundle"] = adjust(local, targets, std_xy, None if gcp.flat_z and flat_z_free else std_z)
+        z_free = gcp.flat_z and flat_z_free
+        out["bundle"], out["control_std"] = _adjust_with_control(local, targets, std_xy, std_z, z_free)
         ids = sorted(local.points3D)
         before = np.array([rec.point3D(i).xyz for i in ids])
         after = np.array([local.point3D(i).xyz for i in ids])
@@ -298,8 +312,9 @@ def georeference(rec: pycolmap.Reconstruction, gcp: GcpFile, control: list[str],
     })
     if gcp.flat_z:
         out["note"] = "every target Z in the file is the same, so only XY accuracy means anything"
-    if mode == "bundle":
-        warning = control_disagrees(out["control_rmse_xy"], out["control_rmse_z"], std_xy, out["bundle"]["std_z"])
+    if mode == "bundle" and not out["control_std"]["estimated"]:
+        warning = control_disagrees(out["control_rmse_xy"], out["control_rmse_z"], out["bundle"]["std_xy"],
+                                    out["bundle"]["std_z"])
         if warning:
             out["warning"] = warning
     geo = pycolmap.Reconstruction(local)
@@ -309,6 +324,75 @@ def georeference(rec: pycolmap.Reconstruction, gcp: GcpFile, control: list[str],
 
 #: control residuals above this many of the prior's standard deviations say the prior is not the control's accuracy
 DISAGREE = 10.0
+#: where the estimate of the control's accuracy starts (OpenSfM's priors: 1 cm XY, 10 cm Z), its bounds (file
+#: units), how close two estimates in a row must be to have settled, and the most adjustments it takes
+START_STD = (0.01, 0.1)
+STD_BOUNDS = (1e-3, 1e3)
+SETTLED, MAX_ADJUSTMENTS = 0.05, 8
+
+
+def control_misfit(rec: pycolmap.Reconstruction, targets: list[ControlTarget]) -> tuple[float, float, int]:
+    """The a posteriori standard deviations, per axis in XY and in Z, of
+    the control targets about their surveyed positions, where the images
+    alone put them (triangulated from their observations in ``rec``):
+    ``sqrt(sum e^2 / dof)`` with the degrees of freedom a similarity leaves
+    (2n - 4 in XY, n - 1 in Z); and n."""
+    e = []
+    for t in targets:
+        views = _views_of(rec, t)
+        tri = _triangulate_views(t.name, views) if len(views) >= 2 else None
+        if tri is not None and tri.xyz is not None:
+            e.append(tri.xyz - t.surveyed)
+    n = len(e)
+    if n < 3:
+        return math.nan, math.nan, n
+    e = np.asarray(e)
+    return (float(math.sqrt((e[:, :2] ** 2).sum() / max(2 * n - 4, 1))),
+            float(math.sqrt((e[:, 2] ** 2).sum() / max(n - 1, 1))), n)
+
+
+def _adjust_with_control(local: pycolmap.Reconstruction, targets: list[ControlTarget], std_xy: float | None,
+                         std_z: float | None, z_free: bool) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The bundle adjustment with the control (:func:`.bundle.adjust`), in
+    place.  A standard deviation given is the prior as it is; one not given
+    (None) is estimated from the data, as adjustment software does: adjust,
+    take the a posteriori standard deviation of the control about where the
+    images put it (:func:`control_misfit`) as the next prior, and again,
+    until two in a row agree within :data:`SETTLED`.  Returns what the
+    solver did and ``control_std``: the priors used, whether estimated, the
+    adjustments it took and whether it settled."""
+    fixed_xy, fixed_z = std_xy is not None, std_z is not None or z_free
+    sx, sz = std_xy if fixed_xy else START_STD[0], (std_z if std_z is not None else START_STD[1])
+    start = pycolmap.Reconstruction(local)
+    history, settled = [], fixed_xy and fixed_z
+    for k in range(1 if settled else MAX_ADJUSTMENTS):
+        work = pycolmap.Reconstruction(start)
+        solved = adjust(work, targets, sx, None if z_free else sz)
+        history.append([sx, None if z_free else sz])
+        if fixed_xy and fixed_z:
+            break
+        ex, ez, _ = control_misfit(work, targets)
+        nx = sx if fixed_xy or not math.isfinite(ex) else min(max(ex, STD_BOUNDS[0]), STD_BOUNDS[1])
+        nz = sz if fixed_z or not math.isfinite(ez) else min(max(ez, STD_BOUNDS[0]), STD_BOUNDS[1])
+        if abs(nx / sx - 1) <= SETTLED and abs(nz / sz - 1) <= SETTLED:
+            settled = True
+            break
+        sx, sz = nx, nz
+    _copy_into(local, work)
+    return solved, {"xy": sx, "z": None if z_free else sz, "estimated": not (fixed_xy and fixed_z),
+                    "adjustments": len(history), "settled": settled, "history": history}
+
+
+def _copy_into(rec: pycolmap.Reconstruction, work: pycolmap.Reconstruction) -> None:
+    """The cameras, poses and points of ``work`` (an adjusted copy) into ``rec``."""
+    for cid, cam in rec.cameras.items():
+        cam.params = work.camera(cid).params
+    for fid, frame in rec.frames.items():
+        if frame.has_pose:
+            frame.rig_from_world = work.frame(fid).rig_from_world
+    for pid, p in rec.points3D.items():
+        p.xyz = work.point3D(pid).xyz
+    rec.update_point_3d_errors()
 
 
 def control_disagrees(rmse_xy: float, rmse_z: float, std_xy: float, std_z: float | None) -> str | None:
@@ -321,9 +405,9 @@ def control_disagrees(rmse_xy: float, rmse_z: float, std_xy: float, std_z: float
     check points worse than a similarity (docs/georeferencing.md)."""
     said = []
     if math.isfinite(rmse_xy) and rmse_xy > DISAGREE * std_xy:
-        said.append(f"{rmse_xy:.3g} in XY, {rmse_xy / std_xy:.0f} times --gcp-std-xy {std_xy:g}")
+        said.append(f"{rmse_xy:.3g} in XY, {rmse_xy / std_xy:.0f} times --gcp-std-xy {std_xy:.3g}")
     if std_z is not None and math.isfinite(rmse_z) and rmse_z > DISAGREE * std_z:
-        said.append(f"{rmse_z:.3g} in Z, {rmse_z / std_z:.0f} times --gcp-std-z {std_z:g}")
+        said.append(f"{rmse_z:.3g} in Z, {rmse_z / std_z:.0f} times --gcp-std-z {std_z:.3g}")
     if not said:
         return None
     return ("after the adjustment the control points lie " + " and ".join(said)

@@ -25,6 +25,10 @@ GPS_IFD = 0x8825
 _LAT_REF, _LAT, _LON_REF, _LON, _ALT_REF, _ALT = 1, 2, 3, 4, 5, 6
 
 
+#: the altitudes a camera can be at (metres above sea level): the Dead Sea's shore to an airliner's ceiling
+ALTITUDES = (-500.0, 20_000.0)
+
+
 class GpsError(ValueError):
     """EXIF GPS that cannot be read; the message names the file."""
 
@@ -76,6 +80,9 @@ def read_gps(path: str | Path) -> GpsFix | None:
         alt = -alt if below else alt
         if not math.isfinite(alt):
             alt = None
+        elif not ALTITUDES[0] <= alt <= ALTITUDES[1]:
+            raise GpsError(f"{path}: EXIF GPS altitude {alt:.6g} m is not on or above the Earth (a camera flies "
+                           f"from {ALTITUDES[0]:g} to {ALTITUDES[1]:g} m)")
     if (lat, lon) == (0.0, 0.0):  # what a camera without a fix writes
         return None
     return GpsFix(lat, lon, alt)

@@ -21,10 +21,16 @@ from typing import Any
 import pycolmap
 
 from . import gps as G
-from .gcp import GcpFile, parse_gcp, split_targets
-from ..methods.registry import POSITIVE
+from .gcp import GcpFile, parse_gcp, projected_crs, split_targets
+from ..methods.registry import POSITIVE, Range
 from ..options import option
 from .georeference import MODES, georeference as fit_control
+
+
+def frame(text: str) -> str:
+    """A GPS output frame as given, checked to be projected in metres (:func:`~.gcp.projected_crs`)."""
+    projected_crs(text)
+    return text
 
 
 @dataclass
@@ -41,11 +47,15 @@ class GeoOptions:
     mode: str = option("bundle", "bundle: the control points in a bundle adjustment with a prior on their surveyed "
                        "coordinates (as OpenSfM and OpenDroneMap); similarity: one similarity fit",
                        flag="--gcp-mode", dest="gcp_mode", choices=MODES)
-    std_xy: float = option(0.01, "bundle mode: standard deviation of the surveyed X and Y, in the file's units",
-                           flag="--gcp-std-xy", dest="gcp_std_xy", valid=POSITIVE)
-    std_z: float = option(0.1, "bundle mode: standard deviation of the surveyed Z, in the file's units",
-                          flag="--gcp-std-z", dest="gcp_std_z", valid=POSITIVE)
-    crs: str | None = option(None, "GPS: the output frame, e.g. EPSG:32615 (default: the images' UTM zone)", kind=str)
+    std_xy: float | None = option(None, "bundle mode: standard deviation of the surveyed X and Y, in the file's units, "
+                                  "held fixed (default: estimated from the data, the control's a posteriori "
+                                  "standard deviation about where the images put it, iterated until it settles)",
+                                  flag="--gcp-std-xy", dest="gcp_std_xy", kind=float, valid=Range(1e-6, 1e6))
+    std_z: float | None = option(None, "bundle mode: standard deviation of the surveyed Z, in the file's units, held "
+                                 "fixed (default: estimated, as XY)", flag="--gcp-std-z", dest="gcp_std_z", kind=float,
+                                 valid=Range(1e-6, 1e6))
+    crs: str | None = option(None, "GPS: the output frame, a projected CRS in metres, e.g. EPSG:32615 (default: the "
+                             "images' UTM zone)", parse=frame)
 
 
 @dataclass

@@ -93,6 +93,31 @@ def read_file(path: str | os.PathLike, limit: int) -> bytes:
     return raw
 
 
+#: a stage that fails with less than this free on its disk failed for room (the disk is full)
+FULL = 64 << 20
+
+
+def free_bytes(path: str | os.PathLike) -> int:
+    """Bytes free for this process on the disk that holds ``path`` (or the
+    nearest folder above it that exists)."""
+    p = Path(path).absolute()
+    while not p.exists() and p.parent != p:
+        p = p.parent
+    return shutil.disk_usage(p).free
+
+
+def room_problem(path: str | os.PathLike, need: int = FULL) -> str | None:
+    """"the disk is full ..." where less than ``need`` bytes are free under
+    ``path``, else None."""
+    try:
+        free = free_bytes(path)
+    except OSError:
+        return None
+    if free >= need:
+        return None
+    return f"the disk is full ({free / 2**20:.0f} MB free in {Path(path).absolute()}); make room and run again"
+
+
 def _umask() -> int:
     mask = os.umask(0o022)
     os.umask(mask)

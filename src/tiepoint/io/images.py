@@ -620,16 +620,24 @@ def scan_images(folder: str | os.PathLike) -> tuple[list[Path], list[tuple[Path,
     return images, sorted(not_read)
 
 
-def long_side(folder: str | os.PathLike, names: list[str]) -> int | None:
-    """The longest side (px) among the images ``names`` of ``folder``, from
-    their headers (None where none can be read)."""
-    sides = []
+def image_sizes(folder: str | os.PathLike, names: list[str]) -> dict[tuple[int, int], list[str]]:
+    """The images ``names`` of ``folder`` by their size (width, height) as
+    their headers give it; an unreadable header is left out (whatever reads
+    the file whole will say what is wrong)."""
+    out: dict[tuple[int, int], list[str]] = {}
     for n in names:
         try:
             with os.fdopen(open_regular(Path(folder) / n), "rb") as f, Image.open(f) as im:
-                sides.append(max(im.size))
-        except Exception:  # an unreadable header: whatever reads the file whole will say what is wrong
+                out.setdefault(tuple(im.size), []).append(n)
+        except Exception:
             continue
+    return out
+
+
+def long_side(folder: str | os.PathLike, names: list[str]) -> int | None:
+    """The longest side (px) among the images ``names`` of ``folder``, from
+    their headers (None where none can be read)."""
+    sides = [max(size) for size in image_sizes(folder, names)]
     return max(sides) if sides else None
 
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from ..io.files import HashCache, TooLarge, write_json
+from ..io.files import HashCache, TooLarge, room_problem, write_json
 from ..io.images import DEFAULT_MAX_PIXELS, max_bytes
 from ..runtime import FolderLock
 from ..text import printable
@@ -98,7 +98,9 @@ def run_stage(ledger: Ledger, name: str, key: str, check: Callable[[dict], str |
     info.setdefault("seconds", dt)
     problem = check(info)
     if problem is not None:
-        raise StageError(f"{who}: {name} finished, but {problem}")
+        full = room_problem(ledger.root)
+        raise StageError(f"{who}: {name} failed: {full} (finished stages are kept)" if full
+                         else f"{who}: {name} finished, but {problem}")
     return StageRun(name, ledger.record(name, key, **info), dt)
 
 

@@ -307,7 +307,7 @@ def mapping(database: Path, image_dir: Path, out_dir: Path, opts: SfmOptions, se
         mo.num_threads = opts.threads
         mo.min_model_size = opts.min_model_size
         recs = pycolmap.incremental_mapping(database, image_dir, raw, options=mo)
-    models = sorted(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()), reverse=True)
+    models = largest_first(recs.values())
     shutil.rmtree(raw)
     for i, r in enumerate(models):
         d = out_dir / str(i)
@@ -345,10 +345,19 @@ def incremental_mapping(database: Path, image_dir: Path, out_dir: Path, opts: Sf
     return mapping(database, image_dir, out_dir, opts, seed, "incremental")
 
 
+def largest_first(recs) -> list[pycolmap.Reconstruction]:
+    """The models among ``recs`` (degenerate fits left out: :func:`is_model`),
+    largest first: by registered images, then 3D points."""
+    return sorted((r for r in recs if is_model(r)), key=lambda r: (r.num_reg_images(), r.num_points3D()),
+                  reverse=True)
+
+
 def load_models(out_dir: Path) -> list[pycolmap.Reconstruction]:
-    """The numbered models under ``out_dir`` (:func:`read_model` each)."""
+    """The models under ``out_dir`` (:func:`read_model` each), largest
+    first, a degenerate fit left by an earlier version left out
+    (:func:`largest_first`)."""
     dirs = sorted((d for d in out_dir.iterdir() if d.is_dir() and d.name.isdigit()), key=lambda d: int(d.name))
-    return [read_model(d) for d in dirs]
+    return largest_first(read_model(d) for d in dirs)
 
 
 def read_model(folder: str | Path) -> pycolmap.Reconstruction:
@@ -402,6 +411,28 @@ def is_model(rec: pycolmap.Reconstruction) -> bool:
     :data:`MODEL_POINTS_PER_IMAGE` per registered image."""
     n, pts = rec.num_reg_images(), rec.num_points3D()
     return n >= 2 and pts >= max(MODEL_MIN_POINTS, MODEL_POINTS_PER_IMAGE * n)
+
+
+def patch_registration(models: list[pycolmap.Reconstruction], patches: list[list[str]]) -> tuple[set[str], int, int]:
+    """What a sample's models register as a user counts it: in each patch,
+    the images of the one model that holds most of them (most 3D points
+    where two hold as many), models that are degenerate fits left out
+    (:func:`is_model`); two models inside one
+    patch are a split, not a registration.  The images so registered, and
+    the 3D points and observations of the models that counted."""
+    real = [m for m in models if is_model(m)]
+    regs = [{m.image(i).name for i in m.reg_image_ids()} for m in real]
+    registered: set[str] = set()
+    counted: set[int] = set()
+    for patch in patches:
+        scored = [(len(regs[k] & set(patch)), real[k].num_points3D(), -k) for k in range(len(real))]
+        if not scored or max(scored)[0] == 0:
+            continue
+        k = -max(scored)[2]
+        registered |= regs[k] & set(patch)
+        counted.add(k)
+    return (registered, sum(real[k].num_points3D() for k in counted),
+            sum(real[k].compute_num_observations() for k in counted))
 
 
 def match_stats(database: Path, names: list[str] | None = None) -> dict[str, Any]:

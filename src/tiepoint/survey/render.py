@@ -167,14 +167,12 @@ class SurveySpec:
 
 def _crs(text: str):
     """A projected CRS in metres from a gcp_list-style header, or ValueError."""
-    import pyproj
+    from ..geo.gcp import projected_crs
 
-    from ..geo.gcp import parse_projection
-
-    crs = pyproj.CRS.from_wkt(parse_projection(text))
-    if not crs.is_projected or crs.axis_info[0].unit_name not in ("metre", "meter"):
-        raise ValueError(f"crs {text!r} is not a projected CRS in metres (a UTM zone such as EPSG:32632 is)")
-    return crs
+    try:
+        return projected_crs(text)
+    except ValueError as e:
+        raise ValueError(f"crs {e}") from None
 
 
 @dataclass
