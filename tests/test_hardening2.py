@@ -382,3 +382,54 @@ def test_a_full_disk_is_said_so_in_one_line(tmp_path, capsys):
         assert "the disk is full" in line and "MB free" in line
     finally:
         subprocess.run(["umount", str(mnt)], capture_output=True)
+
+
+# ------------------------------------------------ 7, 11 and the minor ones: options checked when parsed
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["compare", "IN", "WS", "--pipeline", "x=clahe", "--pipeline", "x=he"], "--pipeline 'x' is given twice"),
+    (["tune", "IN", "WS", "--pipeline", "clahe-clip2=clahe clip=3"], "--pipeline name 'clahe-clip2' is taken"),
+    (["tune", "IN", "WS", "--pipeline", "mine+sift-0.001=he"], "--pipeline name 'mine+sift-0.001' is taken"),
+    (["tune", "IN", "WS", "--pipeline", "bad=clahe clip=-3"], "clip"),
+    (["compare", "IN", "WS", "--methods", "clahe,clahe"], "--methods names clahe twice"),
+    (["compare", "IN", "WS", "--sweep", "0,-1,nan"], "SIFT thresholds of the sweep must be between 0 and 1"),
+    (["compare", "IN", "WS", "--seed", "4294967295", "--repeats", "2"], "the mapping seeds would pass 4294967295"),
+    (["compare", "IN", "WS", "--camera-params", "nan"], "--camera-params 'nan': RADIAL takes 5 finite numbers"),
+])
+def test_options_are_refused_before_any_work(tmp_path, capsys, argv, says):
+    src = _photos(tmp_path / "in")
+    ws = tmp_path / "ws"
+    argv = [str(src) if a == "IN" else str(ws) if a == "WS" else a for a in argv]
+    assert main(argv) == 2
+    (line,) = _err_lines(capsys)
+    assert says in line
+    assert not (ws / "variants").exists() and not (ws / "tune").exists()
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["tune", "IN", "WS", "--seed", "-5"], "--seed: must be"), (["compare", "IN", "WS", "--seed", "-1"], "--seed"),
+    (["compare", "IN", "WS", "--threads", "0"], "--threads"), (["tune", "IN", "WS", "--threads", "-1"], "--threads"),
+    (["compare", "IN", "WS", "--scheduler", "javascript:alert(1)"], "is not a scheduler address"),
+    (["demo", "WS", "--k1", "nan"], "--k1"), (["compare", "IN", "WS", "--gcp-std-xy", "1e-300"], "--gcp-std-xy"),
+    (["tune", "IN", "WS", "--patch", "2"], "--patch"),
+])
+def test_a_bad_option_value_names_the_option_when_parsed(tmp_path, capsys, argv, says):
+    src = _photos(tmp_path / "in")
+    argv = [str(src) if a == "IN" else str(tmp_path / "ws") if a == "WS" else a for a in argv]
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2 and says in capsys.readouterr().err.splitlines()[-1]
+    assert not (tmp_path / "ws").exists()
+
+
+def test_demo_refuses_an_image_size_no_memory_holds(tmp_path, capsys):
+    assert main(["demo", str(tmp_path / "d"), "--image-size", "99999999x99999999", "--render-only"]) == 2
+    assert "each side must be 16 to 20,000 pixels" in _err_lines(capsys)[0]
+
+
+def test_the_names_tune_gives_are_reserved():
+    from tiepoint.experiment.options import GENERATED
+    from tiepoint.experiment.tune import NEIGHBOURS, WIDE
+
+    assert {n for n, _ in WIDE} | {n for ns in NEIGHBOURS.values() for n, _ in ns} <= set(GENERATED)

@@ -548,3 +548,42 @@ def _write_and_build(root, doc):
     ws = _write(root, doc)
     build_report(ws)
     return ws
+
+
+def _seeded(name, kind, folder, points, registered=(25, 25, 25)):
+    """A variant with one run per mapping seed (the mean and the repeats as compare writes them)."""
+    reps = [{"registered": r, "points3D": p} for r, p in zip(registered, points)]
+    return _variant(name, kind, folder, registered=sum(registered) / len(registered),
+                    points3D=sum(points) / len(points), repeats=reps, images=25)
+
+
+def test_the_verdict_states_the_margin_against_the_seed_to_seed_spread(tmp_path):
+    """Issue 26, item 4: lom buu's +2.6 % on one seed was called a win.
+    Margin and spread worked by hand: the enhancement's mean 1,499 against
+    the control's 1,461 is +2.6 %; the control's seeds range over 1,420 to
+    1,500, 80 points, 5.5 % of its mean: within, so a tie."""
+    images = tmp_path / "images"
+    orig = _seeded("original", "original", images, [295, 295, 295])
+    tie = [orig, _seeded("he", "enhanced", images, [1490, 1499, 1508]),
+           _seeded("sift-0.001", "control", images, [1420, 1463, 1500])]
+    v = results.verdict(tie, "sift-0.001")
+    assert v["winner"] == "he" and v["against"] == "sift-0.001" and v["measure"] == "points3D" and v["seeds"] == 3
+    assert v["margin_pct"] == pytest.approx(100 * (1499 - 1461) / 1461) and v["margin_pct"] == pytest.approx(2.6, abs=0.05)
+    assert v["spread_pct"] == pytest.approx(100 * 80 / 1461) and v["decided"] is False
+    text = results.summarise(tie, "sift-0.001")["text"]
+    assert "the enhancement ties with it (he leads by +2.6 % on 3D points (spread 5.5 %, 3 seeds), within" in text
+    win = [orig, _seeded("he", "enhanced", images, [1700, 1710, 1690]), tie[2]]
+    v = results.verdict(win, "sift-0.001")
+    assert v["decided"] is True and v["margin_pct"] == pytest.approx(100 * (1700 - 1461) / 1461)
+    assert "the enhancement beats it by +16.4 % on 3D points (spread 5.5 %, 3 seeds)" in results.summarise(win, "sift-0.001")["text"]
+    loss = [orig, _seeded("he", "enhanced", images, [1200, 1210, 1190], registered=(24, 24, 24)), tie[2]]
+    v = results.verdict(loss, "sift-0.001")  # registered images decide where they differ: 25 against 24
+    assert v["winner"] == "sift-0.001" and v["measure"] == "registered" and v["spread_pct"] == 0.0 and v["decided"]
+    assert "does not earn its keep" in results.summarise(loss, "sift-0.001")["text"]
+    one = [_variant("original", "original", images), _variant("he", "enhanced", images, points3D=150),
+           _variant("sift-0.001", "control", images, points3D=146)]
+    v = results.verdict(one, "sift-0.001")
+    assert v["seeds"] == 1 and v["spread_pct"] is None and v["decided"] is None
+    assert "from one seed (run with --repeats 3" in results.summarise(one, "sift-0.001")["text"]
+    assert all(v["decided"] == (abs(v["margin_pct"]) > v["spread_pct"]) for v in
+               (results.verdict(x, "sift-0.001") for x in (tie, win, loss)))

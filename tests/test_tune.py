@@ -463,3 +463,17 @@ def test_compare_auto_runs_the_top_the_original_and_the_control(survey, tmp_path
     assert check["choice"] == tuned["choice"]["name"] and set(check["full_order"]) == set(names)
     assert -1 <= check["spearman"] <= 1 and check["choice_full_rank"] >= 1
     assert "Tune" in (ws / "tables.md").read_text()
+
+
+@pytest.mark.slow
+def test_a_resumed_tune_keeps_the_time_of_the_run_that_computed_it(survey, tmp_path):
+    """Issue 26, item 5: a resumed tune overwrote 47 s with 2.5 s, and the
+    report printed 2 s."""
+    first = subprocess.run(_tune(survey.dark, tmp_path / "ws", "--json"), capture_output=True, text=True, timeout=900)
+    assert first.returncode == 0, first.stderr
+    a = json.loads(first.stdout)
+    again = subprocess.run(_tune(survey.dark, tmp_path / "ws", "--json"), capture_output=True, text=True, timeout=900)
+    assert again.returncode == 0, again.stderr
+    b = json.loads(again.stdout)
+    assert b["resumed"] is True and b["seconds"] == a["seconds"] and b["stage_seconds"] == a["stage_seconds"]
+    assert b["resume_seconds"] < a["seconds"] and b["ranking"] == a["ranking"]

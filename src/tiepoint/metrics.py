@@ -1,5 +1,8 @@
-"""Image quality metrics of the first paper (Tables 2 and 3) and the second
-paper's Sobel edge comparison (docs/methods.md, sections 6 and 7).
+"""Image quality metrics of the first paper (Motayyeb et al., "Enhancing
+contrast of images to improve geometric accuracy of a UAV photogrammetry
+project", Tables 2 and 3; its Equations 3 onwards) and the second paper's
+Sobel edge comparison (the tunnel CLAHE article, at a threshold of 0.02)
+(docs/methods.md, sections 6 and 7).
 
 Every metric is a pure function of image arrays (RGB order: a BGR array
 from ``cv2.imread`` gives other colourfulness values).  "Grey" means Y of YIQ

@@ -349,6 +349,10 @@ def variant_results(ctx: StageContext, spec: VariantSpec, runs: dict[str, StageR
             out[k] = dense[k]
         out["dense"] = {k: dense[k] for k in dense if k not in ("fingerprint", "run_seconds", "paths")}
         out["dense_run_seconds"] = dense.get("run_seconds", 0.0)
+    for run in runs.values():  # what a stage measured for the row (a stage of the table may add measures so)
+        measures = run.record.get("measures")
+        if isinstance(measures, dict):
+            out.update(measures)
     out["paths"] = {"images": str(ctx.image_dir(spec)), "database": str(v.database),
                     "models": [str(v.sparse(r["seed"])) for r in repeats],
                     "ply": [str(v.ply(r["seed"])) for r in repeats if v.ply(r["seed"]).exists()]}

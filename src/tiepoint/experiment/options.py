@@ -108,8 +108,9 @@ class ExperimentOptions:
                                  "give a pipeline as NAME=PIPELINE instead")
         for name, text in self.pipelines.items():
             resolve(text)  # parse now: a typo fails before hours of work
-            if name in METHODS or name in ("original", "reference") or name.startswith("sift-"):
-                raise ValueError(f"pipeline name {name!r} is taken")
+            taken = reserved(name)
+            if taken:
+                raise ValueError(f"--pipeline name {name!r} is taken: {taken}")
         if self.candidates is not None:
             names = [c["name"] for c in self.candidates]
             if len(set(names)) != len(names) or not names or names[0] != "original":
@@ -137,6 +138,23 @@ class VariantSpec:
     #: the detector's own options (:data:`SfmOptions.DETECTOR <tiepoint.sfm.reconstruct.SfmOptions>`) where the
     #: variant sets them; empty: the run's
     detector: dict[str, Any] = field(default_factory=dict)
+
+
+#: the names of the variants Tiepoint makes itself besides the registry's methods: tune's parameter neighbours
+GENERATED = ("clahe-clip2", "clahe-clip3", "clahe-tiles16", "clahe-clip2-tiles16", "clahe-stretch",
+             "proposed-nobilateral", "proposed-luma", "proposed-logit", "amce-clahe-first", "gamma-0.5")
+
+
+def reserved(name: str) -> str | None:
+    """Why a user's pipeline may not take ``name`` (a variant Tiepoint names
+    itself would replace it, or it would replace that one), else None."""
+    if not name or not name.strip() or "/" in name or name.startswith("."):
+        return "a variant's name is a folder's: no slash, not empty, not hidden"
+    if name in METHODS or name in ("original", "reference"):
+        return "the name of a registry method or of a variant Tiepoint makes"
+    if name.startswith("sift-") or "+" in name or name in GENERATED:
+        return "Tiepoint names its threshold sweep (sift-...), its combinations (...+...) and tune's neighbours so"
+    return None
 
 
 def detector_options(d: Any) -> dict[str, Any]:

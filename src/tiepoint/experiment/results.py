@@ -268,7 +268,7 @@ def verdict_text(v: dict[str, Any], ctrl: dict[str, Any]) -> str:
     said = f"The threshold control ({ctrl['name']}: the original images with a lower SIFT threshold)"
     if v["decided"] is False:
         return (f"{said} registers {n(ctrl['registered'])} images with {n(ctrl['points3D'])} points: the enhancement "
-                f"ties with it ({v['winner']} leads {how[3:]}, within the spread of the mapping seeds).")
+                f"ties with it ({v['winner']} leads {how}, within the spread of the mapping seeds).")
     if v["winner"] == v["enhancement"]:
         return (f"{said} registers {n(ctrl['registered'])} images with {n(ctrl['points3D'])} points: the enhancement "
                 f"beats it {how}.")

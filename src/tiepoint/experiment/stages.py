@@ -25,7 +25,8 @@ steps it needs; :func:`run_steps` runs them in order in this process.  The
 experiment runs the same steps inline, one variant per process of a pool,
 or as tasks on a Dask cluster; ``tune`` runs the first ones on its sample.
 Adding a stage is one function and one entry in :data:`STAGES`
-(docs/architecture.md).
+(docs/architecture.md); what a stage records under ``measures`` joins the
+variant's row in ``results.json``.
 """
 
 from __future__ import annotations

@@ -64,7 +64,7 @@ from . import look
 from . import stages as S
 from .compare import Experiment, check_cameras
 from .context import StageContext, log as default_log, refuse_overlap
-from .options import PROCESS_DIED, ExperimentError, ExperimentOptions, VariantSpec, WorkFailed
+from .options import PROCESS_DIED, ExperimentError, ExperimentOptions, VariantSpec, WorkFailed, reserved
 from .results import TUNE_GATE
 from .workspace import Workspace
 
@@ -153,8 +153,9 @@ def first_round(kind: str = "default", methods: list[str] | None = None, pipelin
     if kind == "wide":
         out += [Candidate(n, str(resolve(p)), base) for n, p in WIDE]
     for name, text in (pipelines or {}).items():
-        if any(c.name == name for c in out):
-            raise ValueError(f"pipeline name {name!r} is taken")
+        taken = reserved(name)
+        if taken or any(c.name == name for c in out):
+            raise ValueError(f"--pipeline name {name!r} is taken" + (f": {taken}" if taken else ""))
         out.append(Candidate(name, str(resolve(text)), base))
     return _unique(out)
 
@@ -327,13 +328,14 @@ def sample_measures(ws: Workspace, name: str, seed: int, sample: Sample) -> dict
     v = ws.variant(name)
     f = R.feature_stats(v.database)
     n = max(len(sample.images), 1)
-    m = R.match_stats(v.database, sample.images)
+    m = R.match_stats(v.database, sample.images, sample.patches)
     models = R.load_models(v.sparse(seed)) if v.sparse(seed).is_dir() else []
     reg, pts, obs = R.patch_registration(models, sample.patches)
     anyreg = {mm.image(i).name for mm in models for i in mm.reg_image_ids()}
     return {"keypoints": sample_keypoints(f.keypoints_per_image, sample.images),
             "inliers": m["inliers"] / n, "matched": m["matched"] / n, "tracks": m["tracks"] / n,
             "tracks3": m["tracks3"] / n, "verified_pairs": m["verified_pairs"], "pairs": len(sample.pairs),
+            "connected": m["connected"],
             "registered": len(reg), "registered_any": len(anyreg), "models": len(models),
             "real_models": sum(R.is_model(mm) for mm in models), "points3D": pts, "observations": obs,
             "points3D_all": sum(mm.num_points3D() for mm in models),
@@ -550,7 +552,9 @@ class TuneOptions:
 
 
 def check_options(opts: TuneOptions) -> None:
-    """Refuse options that cannot give an answer, before any work."""
+    """Refuse options that cannot give an answer, before any work (a
+    pipeline that does not parse or takes a name Tiepoint gives, too)."""
+    first_round(opts.candidates, opts.methods, opts.pipelines, opts.sfm.peak_threshold)
     if (opts.sample and opts.sample < 3) or opts.patch < 3:
         raise TuneError("the sample needs at least 3 images and patches of at least 3")
     if opts.top < 1:

@@ -166,14 +166,14 @@ _register(Step("sigmoid", S.sigmoid, LUMA, signature_params(S.sigmoid, {
     "form": "'printed' (Eq. 2 as printed) or 'logit'",
     "k": "exponent of the logit form (0.5 inverse S, 2 true S)"}, choices={"form": ("printed", "logit")},
     valid={"k": POSITIVE}),
-    "sigmoid normalisation of Y", "first paper, Eq. 2"))
+    "sigmoid normalisation of Y", "Motayyeb et al., Eq. 2"))
 _register(Step("clahe", S.clahe, LUMA, signature_params(S.clahe, {
     "clip": "OpenCV clipLimit: multiple of the mean bin height (default 4)",
     "tiles": "tiles along each side (MATLAB NumTiles, OpenCV tileGridSize)",
     "tile_px": "tile side in pixels instead of a count (0: use tiles)",
     "clip_matlab": "MATLAB/adapthisteq ClipLimit (0-1): clip = 1 + 255 x value",
     "clip_skimage": "scikit-image clip_limit: clip = 256 x value",
-    "stretch": "final linear min-max stretch (second paper)"},
+    "stretch": "final linear min-max stretch (the tunnel CLAHE article)"},
     kinds={"clip": float, "clip_matlab": float, "clip_skimage": float, "tiles": int, "tile_px": int},
     valid={"clip": POSITIVE, "tiles": Range(1), "tile_px": Range(0)}),
     "contrast-limited adaptive histogram equalisation of Y", "Zuiderveld 1994",
@@ -182,7 +182,7 @@ _register(Step("clahe", S.clahe, LUMA, signature_params(S.clahe, {
 _register(Step("he", S.he, LUMA, (), "global histogram equalisation of Y, 256 bins", "docs/methods.md, section 3.1"))
 _register(Step("stretch", S.linear_stretch, LUMA, signature_params(S.linear_stretch, {
     "low": "percentile sent to 0", "high": "percentile sent to 1"}, valid={"low": PERCENT, "high": PERCENT}),
-    "linear contrast stretch of Y between two percentiles", "second paper", validate=_low_below_high))
+    "linear contrast stretch of Y between two percentiles", "the tunnel CLAHE article", validate=_low_below_high))
 _register(Step("gamma", S.gamma, LUMA, signature_params(S.gamma, {"g": "exponent (below 1 brightens)"},
                                                        valid={"g": POSITIVE}) + (_ON_LUMA,),
                "power law x^g", ""))
@@ -226,16 +226,16 @@ def _amce(order: str) -> str:
 METHODS: dict[str, Method] = {
     m.name: m
     for m in (
-        Method("he", "he", "histogram equalisation of the luminance", "baseline (first paper)"),
+        Method("he", "he", "histogram equalisation of the luminance", "baseline (Motayyeb et al.)"),
         Method("clahe", "clahe clip=4 tiles=8", "CLAHE on the luminance, OpenCV clip 4, 8x8 tiles",
-               "Zuiderveld 1994; second paper (add stretch=true for its final stretch)"),
+               "Zuiderveld 1994; the tunnel CLAHE article (add stretch=true for its final stretch)"),
         Method("amce", _amce("sigmoid-first"), "sigmoid and CLAHE on Y, then auto-contrast",
                "Lal, Narasimhadhan, Kumar 2015",
                (Param("order", "sigmoid-first", str, "which of sigmoid and CLAHE runs first",
                       ("sigmoid-first", "clahe-first")),), _amce),
         Method("proposed", "sigmoid, clahe clip_matlab=0.01 tiles=8, autocontrast, bilateral",
                "YIQ, sigmoid of Y, CLAHE of Y, back to RGB, auto-contrast, bilateral filter",
-               "first paper (UAV photogrammetry), section 3"),
+               "Motayyeb et al., \"Enhancing contrast of images to improve geometric accuracy of a UAV photogrammetry project\", section 3"),
     )
 }
 

@@ -61,7 +61,9 @@ def from_levels8(y: np.ndarray) -> np.ndarray:
 
 
 def sigmoid(y: np.ndarray, form: str = "printed", k: float = 0.5) -> np.ndarray:
-    """Sigmoid normalisation of the luminance (first paper, Eq. 2).
+    """Sigmoid normalisation of the luminance (Motayyeb et al., "Enhancing
+    contrast of images to improve geometric accuracy of a UAV
+    photogrammetry project", Eq. 2; docs/methods.md, section 3.4).
 
     ``form="printed"`` is the equation as printed,
     ``S(x) = 1 / (1 + sqrt((1 - x)^2 / x)) = sqrt(x) / (sqrt(x) + 1 - x)``:
@@ -122,7 +124,10 @@ def clahe(y: np.ndarray, clip: float | None = None, tiles: int = 8, tile_px: int
           clip_matlab: float | None = None, clip_skimage: float | None = None,
           stretch: bool = False) -> np.ndarray:
     """Contrast-limited adaptive histogram equalisation (Zuiderveld 1994) of
-    the luminance.
+    the luminance, as Motayyeb et al. apply it after the sigmoid and the
+    tunnel CLAHE article (CLAHE before 3D reconstruction of underground
+    tunnels from a quadrotor camera) with its final stretch
+    (docs/methods.md, section 3).
 
     ``tiles`` x ``tiles`` contextual regions (or square tiles of ``tile_px``
     pixels), histograms of 256 bins clipped at ``clip`` times the mean bin

@@ -151,12 +151,12 @@ def camera_params(model: str, text: str) -> list[float]:
     try:
         values = [float(x) for x in text.split(",")]
     except ValueError:
-        raise ValueError(f"camera parameters {text!r} are not numbers ({model}: {CAMERA_PARAMS[model]})") from None
+        raise ValueError(f"--camera-params {text!r}: not numbers ({model}: {CAMERA_PARAMS[model]})") from None
     if len(values) != len(want) or not all(math.isfinite(v) for v in values):
-        raise ValueError(f"camera parameters {text!r}: {model} takes {len(want)} finite numbers "
+        raise ValueError(f"--camera-params {text!r}: {model} takes {len(want)} finite numbers "
                          f"({CAMERA_PARAMS[model]})")
     if any(v <= 0 for k, v in zip(want, values) if k.startswith("f")):
-        raise ValueError(f"camera parameters {text!r}: the focal length must be positive")
+        raise ValueError(f"--camera-params {text!r}: the focal length must be positive")
     return values
 
 
@@ -435,7 +435,8 @@ def patch_registration(models: list[pycolmap.Reconstruction], patches: list[list
             sum(real[k].compute_num_observations() for k in counted))
 
 
-def match_stats(database: Path, names: list[str] | None = None) -> dict[str, Any]:
+def match_stats(database: Path, names: list[str] | None = None,
+                patches: list[list[str]] | None = None) -> dict[str, Any]:
     """What the verified matches of a database hold, before any mapping
     (deterministic, unlike a model): the verified pairs and their inlier
     matches, and the *tracks* they chain: features joined by verified
@@ -444,7 +445,11 @@ def match_stats(database: Path, names: list[str] | None = None) -> dict[str, Any
     images, ``tracks3`` in three or more, ``matched`` the features in at
     least one verified match; per image of ``names`` (all the database's
     where None) where ``per_image`` is wanted, divide by their number.
-    Noise gives keypoints that match nothing, so it adds none of these."""
+    Noise gives keypoints that match nothing, so it adds none of these.
+    ``connected``: the images the verified pairs join into one piece (the
+    largest connected component of the view graph; with ``patches``, in
+    each patch, the images counted once), what a mapper could register
+    at most."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -459,7 +464,7 @@ def match_stats(database: Path, names: list[str] | None = None) -> dict[str, Any
     offset, start = {}, 0
     for i in sorted(keep):
         offset[i], start = start, start + counts[i]
-    rows, cols, pairs, inliers = [], [], 0, 0
+    rows, cols, pairs, inliers, edges = [], [], 0, 0, []
     for pid, g in zip(pair_ids, geos):
         a, b = pycolmap.pair_id_to_image_pair(pid)
         m = np.asarray(g.inlier_matches)
@@ -467,9 +472,12 @@ def match_stats(database: Path, names: list[str] | None = None) -> dict[str, Any
             continue
         pairs += 1
         inliers += len(m)
+        edges.append((images[a], images[b]))
         rows.append(m[:, 0].astype(np.int64) + offset[a])
         cols.append(m[:, 1].astype(np.int64) + offset[b])
-    out = {"verified_pairs": pairs, "inliers": inliers, "tracks": 0, "tracks3": 0, "matched": 0}
+    groups = patches if patches else [[images[i] for i in sorted(keep)]]
+    out = {"verified_pairs": pairs, "inliers": inliers, "tracks": 0, "tracks3": 0, "matched": 0,
+           "connected": len(set().union(*[_largest_piece(g, edges) for g in groups]))}
     if not rows or start == 0:
         return out
     r, c = np.concatenate(rows), np.concatenate(cols)
@@ -483,6 +491,28 @@ def match_stats(database: Path, names: list[str] | None = None) -> dict[str, Any
     per_track = np.bincount(views)
     out.update(tracks=int((per_track >= 2).sum()), tracks3=int((per_track >= 3).sum()), matched=int(touched.sum()))
     return out
+
+
+def _largest_piece(names: list[str], edges: list[tuple[str, str]]) -> set[str]:
+    """The images of ``names`` in the largest piece the ``edges`` (pairs)
+    among them join (a single image where no pair joins any: none)."""
+    inside = set(names)
+    parent = {n: n for n in inside}
+
+    def root(n: str) -> str:
+        while parent[n] != n:
+            parent[n] = parent[parent[n]]
+            n = parent[n]
+        return n
+
+    for a, b in edges:
+        if a in inside and b in inside:
+            parent[root(a)] = root(b)
+    pieces: dict[str, set[str]] = {}
+    for n in sorted(inside):
+        pieces.setdefault(root(n), set()).add(n)
+    best = max(pieces.values(), key=lambda p: (len(p), sorted(p)), default=set())
+    return best if len(best) >= 2 else set()
 
 
 def model_stats(models: list[pycolmap.Reconstruction], names: list[str]) -> dict[str, Any]:
