@@ -14,6 +14,7 @@ run, check and record.
     enhance      the variant's images, through the batch engine (metadata kept and checked)
     extract      SIFT features into database.db (checked: every image is in it)
     match        matching and geometric verification (checked: the recorded pairs are in it)
+    tracks       the tracks the verified matches chain (the candidates for 3D points)
     quality      image quality metrics of the images as written
     map-SEED     mapping (checked: the models load with the recorded sizes)
     dense-SEED   dense cloud and mesh of the largest model (checked: the cloud has its points)
@@ -165,6 +166,24 @@ def match(ctx: StageContext, spec: VariantSpec, seed: None, deps: Deps) -> Stage
         return {"matcher": matcher, "verified_pairs": f.verified_pairs, "matches": f.matches}
 
     return run_stage(v, "match", key, check, work, ctx.log, spec.name)
+
+
+def tracks(ctx: StageContext, spec: VariantSpec, seed: None, deps: Deps) -> StageRun:
+    """The tracks of the variant's verified matches before any mapping
+    (:func:`~tiepoint.sfm.reconstruct.match_stats`): features chained across
+    images, the candidates for 3D points; what tune's score counts on its
+    sample, here for the whole set."""
+    v = ctx.ws.variant(spec.name)
+    key = fingerprint(["tracks", deps["match"].record["fingerprint"]])
+
+    def check(rec: dict) -> str | None:
+        return None if isinstance(rec.get("measures"), dict) else "its measures are missing"
+
+    def work() -> dict[str, Any]:
+        m = R.match_stats(v.database)
+        return {"measures": {"tracks": m["tracks"], "tracks3": m["tracks3"], "matched_features": m["matched"]}}
+
+    return run_stage(v, "tracks", key, check, work, ctx.log, spec.name)
 
 
 def _model_sizes(models: list[pycolmap.Reconstruction]) -> list[list[int]]:
@@ -407,6 +426,7 @@ STAGES = (
     Stage("enhance", enhance, applies=_enhanced),
     Stage("extract", extract, needs=("enhance",)),
     Stage("match", match, needs=("extract",)),
+    Stage("tracks", tracks, needs=("match",)),
     Stage("quality", quality, needs=("enhance",), applies=_measured),
     Stage("map", mapping, needs=("match",), per_seed=True),
     Stage("dense", dense, needs=("map",), per_seed=True, applies=_densified),
