@@ -433,3 +433,48 @@ def test_the_names_tune_gives_are_reserved():
     from tiepoint.experiment.tune import NEIGHBOURS, WIDE
 
     assert {n for n, _ in WIDE} | {n for ns in NEIGHBOURS.values() for n, _ in ns} <= set(GENERATED)
+
+
+def test_one_gps_position_for_every_image_is_not_taken_for_a_layout():
+    """All images at one GPS position shrank tune's sample to 3 images in 8
+    identical patches: such GPS tells the images apart no more than none."""
+    from tiepoint.experiment.tune import choose_sample
+    from tiepoint.geo.gps import spread_out
+
+    names = [f"I{i:02d}.jpg" for i in range(30)]
+    one = {n: np.array([500000.0, 4000000.0, 100.0]) for n in names}
+    assert not spread_out(one) and spread_out({**one, "I00.jpg": np.array([500010.0, 4000000.0, 100.0])})
+    s = choose_sample(names, 12, 8, {}, None, frames=True)  # what tune does once the GPS is set aside
+    assert len(s.images) == 12 and len({tuple(p) for p in s.patches}) == len(s.patches)
+
+
+def test_a_name_with_a_newline_stays_on_one_log_line(capsys):
+    from tiepoint.experiment.context import log
+
+    log("  clahe: cannot enhance evil\nname.jpg: \x1b[31mred")
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "evil\\nname.jpg" in err and "\x1b" not in err
+
+
+DROP_DAC = """
+import ctypes, os, sys
+libc = ctypes.CDLL(None, use_errno=True)
+for cap in (1, 2):  # CAP_DAC_OVERRIDE, CAP_DAC_READ_SEARCH: root then obeys file modes like anyone
+    if libc.prctl(24, cap, 0, 0, 0) != 0:
+        sys.exit(3)
+os.execv(sys.executable, [sys.executable, "-m", "tiepoint"] + sys.argv[1:])
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="drops Linux capabilities when run as root")
+def test_enhance_into_a_read_only_folder_is_one_line_exit_2(tmp_path):
+    src = _photos(tmp_path / "in")
+    out = tmp_path / "ro"
+    out.mkdir()
+    out.chmod(0o555)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+    r = subprocess.run([sys.executable, "-c", DROP_DAC, "enhance", str(src), str(out), "--jobs", "1"],
+                       capture_output=True, text=True, env=env, timeout=120)
+    out.chmod(0o755)
+    lines = [x for x in r.stderr.splitlines() if x.startswith("tiepoint: ")]
+    assert r.returncode == 2 and len(lines) == 1 and "cannot write in" in lines[0], r.stderr

@@ -187,9 +187,16 @@ class Experiment:
             return
         positions = None
         if sfm.matcher != "retrieval" and (sfm.matcher == "spatial" or len(self.names) > R.EXHAUSTIVE_UP_TO):
-            from ..geo.gps import projected
+            from ..geo.gps import ONE_PLACE, projected, spread_out
 
             positions = projected(self.ctx.control.fixes)[0]
+            if positions and not spread_out(positions):
+                if sfm.matcher == "spatial":
+                    raise ExperimentError(f"{self.images}: spatial matching needs GPS that tells the images apart; "
+                                          f"every image's is within {ONE_PLACE:g} m of one place")
+                self.log(f"  warning: every image's GPS is within {ONE_PLACE:g} m of one place: pairs are chosen by "
+                         "the images, not by their GPS")
+                positions = {}
             if len(positions) < len(self.names):
                 if sfm.matcher == "spatial":
                     raise ExperimentError(f"{self.images}: spatial matching needs GPS in every image's EXIF; "

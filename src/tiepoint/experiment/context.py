@@ -18,13 +18,16 @@ import pycolmap
 from ..geo.service import Control, GeoOptions
 from ..io.images import RAW_SUFFIXES, list_images
 from ..sfm import reconstruct as R
+from ..text import printable
 from .options import ExperimentError, ExperimentOptions, VariantSpec
 from .workspace import Workspace
 
 
 def log(msg: str) -> None:
-    """The experiment's log: one line on stderr."""
-    print(msg, file=sys.stderr, flush=True)
+    """The experiment's log: one line on stderr, whatever the names in it
+    hold (a newline or a terminal escape in a file name is written as an
+    escape, :func:`~tiepoint.text.printable`)."""
+    print(printable(msg), file=sys.stderr, flush=True)
 
 
 def refuse_raw(folder: Path, names: list[str]) -> None:
@@ -110,7 +113,10 @@ class StageContext:
             control = Control.load(opts.gcp, opts.check, opts.check_auto, opts.sfm.seed, images, names)
         except ValueError as e:
             raise ExperimentError(str(e)) from None
-        return cls(images, ws, opts, names, control, log, ws.root if inside is None else inside)
+        ctx = cls(images, ws, opts, names, control, log, ws.root if inside is None else inside)
+        for w in control.gps_warnings:  # an image whose GPS cannot be used is said, once, not skipped unsaid
+            log(f"  warning: {w}")
+        return ctx
 
     def __getstate__(self) -> dict[str, Any]:
         """What a worker process gets: not the reference model (read there

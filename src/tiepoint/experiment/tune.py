@@ -591,9 +591,13 @@ def draw_sample(probe: StageContext, ws: Workspace, opts: TuneOptions, log: Call
     neighbours = None
     frames = R.choose_matcher(names, False, opts.sfm.matcher) == "sequential"
     if len(names) > size:
-        from ..geo.gps import projected
+        from ..geo.gps import ONE_PLACE, projected, spread_out
 
         positions = projected(probe.control.fixes)[0]
+        if positions and not spread_out(positions):
+            log(f"tune: every image's GPS is within {ONE_PLACE:g} m of one place: the sample is chosen by the "
+                "images, not by their GPS")
+            positions = {}
         if len(positions) != len(names) and not frames:
             neighbours = look.neighbours(ws, images, names, opts.sfm, max(opts.patch, 10), log)
     sample = choose_sample(names, size, opts.patch, positions, neighbours, frames)

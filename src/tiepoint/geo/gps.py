@@ -138,6 +138,20 @@ def projected(fixes: dict[str, GpsFix], crs=None) -> tuple[dict[str, np.ndarray]
     return {n: np.array([x[i], y[i], with_alt[n].alt], float) for i, n in enumerate(names)}, crs
 
 
+#: positions closer together than this (metres) are one place: GPS that cannot tell the images apart
+ONE_PLACE = 1.0
+
+
+def spread_out(positions: dict[str, np.ndarray]) -> bool:
+    """Whether GPS positions tell the images apart (they are not all within
+    :data:`ONE_PLACE` of their centre, as a camera that wrote one fix for
+    every image would leave them)."""
+    if len(positions) < 2:
+        return False
+    xy = np.array([p[:2] for p in positions.values()], float)
+    return float(np.max(np.linalg.norm(xy - xy.mean(0), axis=1))) >= ONE_PLACE
+
+
 def crs_name(crs) -> str:
     """``EPSG:NNNN`` where the CRS (anything pyproj reads) has a code, else
     its WKT."""
