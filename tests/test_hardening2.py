@@ -477,4 +477,4 @@ def test_enhance_into_a_read_only_folder_is_one_line_exit_2(tmp_path):
                        capture_output=True, text=True, env=env, timeout=120)
     out.chmod(0o755)
     lines = [x for x in r.stderr.splitlines() if x.startswith("tiepoint: ")]
-    assert r.returncode == 2 and len(lines) == 1 and "cannot write in" in lines[0], r.stderr
+    assert r.returncode == 2 and len(lines) == 1 and "cannot write there" in lines[0], r.stderr

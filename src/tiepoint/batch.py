@@ -606,6 +606,8 @@ def _run(root: Path, pairs, pipeline, quality, jobs, scheduler, verify, max_pixe
             seen_cameras.add(key)
         tasks.append(Task(rel, str(s), str(d), check))
     summary.check_seconds = time.perf_counter() - t0
+    if tasks:
+        _refuse_unwritable(root)
     bar = progress_bar(len(tasks), progress, log)
     try:
         for outcome in _execute(tasks, pipeline, quality, max_pixels, jobs, scheduler, summary):
@@ -629,6 +631,22 @@ def _run(root: Path, pairs, pipeline, quality, jobs, scheduler, verify, max_pixe
         unsaved = _close(manifest)
     if unsaved:
         raise BatchError(unsaved)
+
+
+def _refuse_unwritable(root: Path) -> None:
+    """One line for an output folder that cannot be written into (read-only,
+    no permission), before any work: not one failure per file.  Called
+    only where there is something to write (up-to-date outputs in a
+    read-only folder are fine); a sub-folder in the way fails its own files."""
+    import tempfile
+
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".tiepoint-probe-", suffix=".part", dir=root)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise BatchError(f"{printable(root)}: cannot write there ({e.strerror or e}); nothing was written") from None
 
 
 def _commit(manifest: Manifest, outcome: Outcome, src: Path, dst: Path, options: str) -> Outcome:

@@ -116,8 +116,6 @@ def run_enhance(args: argparse.Namespace) -> int:
 
     if not Path(args.input).exists():
         raise UsageError(f"{args.input}: no such file or folder")
-    out = Path(args.output)
-    output_folder(out if Path(args.input).is_dir() or out.is_dir() else out.parent, "output")  # one line, not one a file
     try:
         pipeline = str(resolve(args.method, **params(args.param)))
     except ValueError as e:
