@@ -147,6 +147,12 @@ class StageContext:
         """The camera's own images of the variant (their EXIF, their colours)."""
         return spec.source if spec.kind == "reference" else self.images
 
+    @property
+    def features(self) -> Path:
+        """Where OpenCV's detections of the images are kept for every variant
+        and run of the workspace (the one around a tune's sample)."""
+        return (self.inside or self.ws.root) / "features"
+
     def sfm(self, spec: VariantSpec) -> R.SfmOptions:
         return replace(self.opts.sfm, peak_threshold=spec.peak_threshold, **spec.detector)
 

@@ -112,24 +112,58 @@ def quality(ctx: StageContext, spec: VariantSpec, seed: None = None, deps: Deps 
     return run_stage(v, "quality", key, check, work, ctx.log, spec.name)
 
 
+#: the lowest peak threshold an OpenCV detection serves (the sweep's lowest; a variant's own where it is lower)
+SHARED_FLOOR = 0.001
+CVSIFT_VERSION = 1  # bump when an OpenCV detection of the same image and options would change
+
+
 def extract(ctx: StageContext, spec: VariantSpec, seed: None = None, deps: Deps | None = None) -> StageRun:
+    """SIFT features of the variant's images into its database: by COLMAP,
+    or by OpenCV from the detections every variant of the same images
+    shares (one detection serves the whole threshold sweep)."""
     v = ctx.ws.variant(spec.name)
     image_dir, names = ctx.image_dir(spec), ctx.names_of(spec)
     sfm = ctx.sfm(spec)
+    listed = listing(image_dir, names, ctx.ws.digests)
     # the images by their content only, so a moved workspace or a survey copied again resumes
-    key = fingerprint(["extract", pycolmap.__version__, listing(image_dir, names, ctx.ws.digests),
-                       sfm.fields("extract")])
+    key = fingerprint(["extract", pycolmap.__version__, listed, sfm.fields("extract")])
 
     def check(rec: dict) -> str | None:
         held = R.database_images(v.database)
         return None if held == sorted(names) else f"its database holds {len(held)} of the {len(names)} images"
 
     def work() -> dict[str, Any]:
-        R.extract(v.database, image_dir, names, sfm)
+        shared = None
+        if sfm.extractor == "opencv":
+            floor = min(SHARED_FLOOR, sfm.peak_threshold)
+            opts = [CVSIFT_VERSION, sfm.max_image_size, sfm.max_features, floor]
+            shared = R.SharedDetections(ctx.features, {n: fingerprint([digest, opts]) for n, _, digest in listed},
+                                        floor, _progress(ctx, spec.name, "features"))
+        R.extract(v.database, image_dir, names, sfm, shared)
         ctx.log(f"  {spec.name}: features extracted")
         return {"images": len(names)}
 
     return run_stage(v, "extract", key, check, work, ctx.log, spec.name)
+
+
+def _progress(ctx: StageContext, who: str, what: str, every: float = 30.0):
+    """A progress line for a long stage, at most every ``every`` seconds:
+    how far, and about how long is left at the pace so far."""
+    said = [0.0]
+
+    def report(done: int, total: int, seconds: float) -> None:
+        if done < total and seconds - said[0] < every:
+            return
+        said[0] = seconds
+        left = seconds / max(done, 1) * (total - done)
+        ctx.log(f"  {who}: {what} {done}/{total} images, {seconds / max(done, 1):.1f} s each"
+                + (f", about {_duration(left)} left" if done < total else ""))
+
+    return report
+
+
+def _duration(seconds: float) -> str:
+    return f"{seconds / 60:.0f} min" if seconds >= 90 else f"{seconds:.0f} s"
 
 
 def match(ctx: StageContext, spec: VariantSpec, seed: None, deps: Deps) -> StageRun:

@@ -32,7 +32,7 @@ from ..sfm.workspace import Variant, own_folder
 
 #: what Tiepoint writes at the top of a workspace (the files a folder of someone else's must not hold)
 WORKSPACE_NAMES = ("experiment.json", "results.json", "tables.md", "report.html", "stages.json", "digests.json",
-                   "look.db", "vocab-tree.bin", "tune.json", "variants", "pairs", "tune")
+                   "look.db", "vocab-tree.bin", "tune.json", "variants", "pairs", "tune", "features")
 #: the mark of a folder Tiepoint made its workspace
 WORKSPACE_MARK = ".tiepoint-workspace"
 

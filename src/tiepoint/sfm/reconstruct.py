@@ -34,6 +34,7 @@ CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV
 #: perspective camera has k1 and k2, and OpenDroneMap's automatic lens prefers Brown's model.
 DEFAULT_CAMERA_MODEL = "RADIAL"
 MATCHERS = ("auto", "exhaustive", "sequential", "spatial", "retrieval")
+EXTRACTORS = ("colmap", "opencv")
 MAPPERS = ("auto", "incremental", "global", "hierarchical")
 #: ``mapper="auto"`` maps this many images or more with the global mapper: the two cost the same up to
 #: 208 images and the global one was faster and closer to the true cameras at 414 (docs/scale.md)
@@ -88,6 +89,10 @@ class SfmOptions:
     #: DSP-SIFT: descriptors pooled over several scales (COLMAP's ``domain_size_pooling``)
     dsp: bool = option(False, "DSP-SIFT: descriptors pooled over several scales (COLMAP's domain_size_pooling; "
                        "slower, and more matches on dark and noisy images)")
+    #: who detects the SIFT features: COLMAP's own (VLFeat), or OpenCV's, whose one detection serves a whole
+    #: threshold sweep (:mod:`tiepoint.sfm.cvsift`)
+    extractor: str = option("colmap", "SIFT by COLMAP (its VLFeat detector) or by OpenCV (one detection serves every "
+                            "threshold of the sweep; first octave -1, no DSP-SIFT)", choices=EXTRACTORS)
 
     def __post_init__(self) -> None:
         if self.camera_model not in CAMERA_MODELS:
@@ -108,6 +113,10 @@ class SfmOptions:
                                  + f", not {v!r}")
         if self.camera_params:
             camera_params(self.camera_model, self.camera_params)
+        if self.extractor not in EXTRACTORS:
+            raise ValueError(f"extractor {self.extractor!r} is not one of {', '.join(EXTRACTORS)}")
+        if self.extractor == "opencv" and (self.dsp or self.first_octave != -1):
+            raise ValueError("OpenCV's SIFT starts at the first octave -1 and has no DSP-SIFT: use --extractor colmap")
 
     def todict(self) -> dict[str, Any]:
         return asdict(self)
@@ -122,7 +131,7 @@ class SfmOptions:
 
     #: options added later, in a fingerprint only where they differ from these defaults (so the stages of a
     #: workspace made before they existed stay up to date)
-    LATER_FIELDS = {"extract": {"first_octave": -1, "dsp": False}}
+    LATER_FIELDS = {"extract": {"first_octave": -1, "dsp": False, "extractor": "colmap"}}
 
     def fields(self, stage: str) -> dict[str, Any]:
         """The options ``stage`` depends on, for its fingerprint."""
@@ -160,15 +169,35 @@ def camera_params(model: str, text: str) -> list[float]:
     return values
 
 
-def extract(database: Path, image_dir: Path, names: list[str], opts: SfmOptions) -> None:
+@dataclass
+class SharedDetections:
+    """Where :mod:`.cvsift` keeps each image's detection for every variant
+    that reads it (``cache``, with ``keys`` per name), and the lowest peak
+    threshold a detection serves."""
+
+    cache: Path
+    keys: dict[str, str]
+    lowest_peak: float
+    progress: Any = None
+
+
+def extract(database: Path, image_dir: Path, names: list[str], opts: SfmOptions,
+            shared: SharedDetections | None = None) -> None:
     """SIFT features of ``names`` (relative to ``image_dir``) into a new
     database, written under a temporary name and renamed when complete,
-    with any journal of the database it replaces removed."""
+    with any journal of the database it replaces removed; by COLMAP, or
+    (``opts.extractor == "opencv"``) by OpenCV from the ``shared``
+    detections (:mod:`.cvsift`)."""
     database = Path(database)
     database.parent.mkdir(parents=True, exist_ok=True)
     part = database.with_name(database.stem + ".part" + database.suffix)
     part.unlink(missing_ok=True)
     _remove_journals(part)
+    if opts.extractor == "opencv":
+        _extract_opencv(part, image_dir, names, opts, shared)
+        _remove_journals(database)
+        part.replace(database)
+        return
     pycolmap.set_random_seed(opts.seed)
     eo = pycolmap.FeatureExtractionOptions()
     eo.num_threads = opts.threads
@@ -177,17 +206,35 @@ def extract(database: Path, image_dir: Path, names: list[str], opts: SfmOptions)
     eo.sift.peak_threshold = opts.peak_threshold
     eo.sift.first_octave = opts.first_octave
     eo.sift.domain_size_pooling = opts.dsp
-    ro = pycolmap.ImageReaderOptions()
-    ro.camera_model = opts.camera_model
-    if opts.camera_params:
-        ro.camera_params = opts.camera_params
-    mode = pycolmap.CameraMode.SINGLE if opts.single_camera else pycolmap.CameraMode.PER_IMAGE
+    mode, ro = _reader(opts)
     pycolmap.extract_features(part, image_dir, image_names=names, camera_mode=mode, reader_options=ro,
                               extraction_options=eo, device=pycolmap.Device.cpu)
     # the old database's write-ahead log (left by a run killed while it matched) would be replayed onto the
     # new file by SQLite, which cannot tell they belong to different databases: it goes first
     _remove_journals(database)
     part.replace(database)
+
+
+def _reader(opts: SfmOptions) -> tuple[Any, pycolmap.ImageReaderOptions]:
+    ro = pycolmap.ImageReaderOptions()
+    ro.camera_model = opts.camera_model
+    if opts.camera_params:
+        ro.camera_params = opts.camera_params
+    return pycolmap.CameraMode.SINGLE if opts.single_camera else pycolmap.CameraMode.PER_IMAGE, ro
+
+
+def _extract_opencv(part: Path, image_dir: Path, names: list[str], opts: SfmOptions,
+                    shared: SharedDetections | None) -> None:
+    from . import cvsift
+
+    if shared is None:
+        raise ValueError("OpenCV extraction needs the workspace's shared detections")
+    dets = cvsift.detections(image_dir, names, shared.cache, shared.keys, opts.max_image_size,
+                             min(shared.lowest_peak, opts.peak_threshold), opts.max_features, opts.threads,
+                             shared.progress)
+    mode, ro = _reader(opts)
+    cvsift.write_database(part, image_dir, sorted(names), mode, ro,
+                          lambda n: cvsift.keypoints_at(dets[n], opts.peak_threshold, opts.max_features))
 
 
 def _remove_journals(database: Path) -> None:

@@ -1,0 +1,98 @@
+"""OpenCV's SIFT into COLMAP's database (issue 29): one detection at the
+sweep's lowest threshold gives every member the keypoints of a detection
+at its own threshold, byte for byte; the database is COLMAP's own."""
+
+import numpy as np
+import pycolmap
+import pytest
+from PIL import Image
+
+from tiepoint.sfm import cvsift
+
+
+def _scene(tmp_path, n=3, w=320, h=240):
+    """Photos of one textured plane seen from shifted viewpoints, with EXIF (a focal length)."""
+    rng = np.random.default_rng(0)
+    big = np.clip(rng.normal(0, 1, (h * 2, w * 3)).cumsum(0).cumsum(1), -1e9, 1e9)
+    big = (255 * (big - big.min()) / (np.ptp(big) + 1e-9)).astype(np.uint8)
+    big = np.clip(big.astype(int) + rng.integers(0, 60, big.shape), 0, 255).astype(np.uint8)
+    ex = Image.Exif()
+    ex[0x010F], ex[0x0110] = "Test", "Cam"
+    ex.get_ifd(0x8769)[0x920A] = 5.0
+    ex.get_ifd(0x8769)[0xA405] = 30
+    folder = tmp_path / "images"
+    folder.mkdir()
+    for i in range(n):
+        crop = big[h // 4: h // 4 + h, 20 * i: 20 * i + w]
+        Image.fromarray(np.stack([crop] * 3, -1)).save(folder / f"{i}.jpg", quality=95, exif=ex)
+    return folder
+
+
+def test_rootsift_bytes_by_hand():
+    d = np.zeros((1, 128), np.float32)
+    d[0, 0], d[0, 1] = 3.0, 1.0  # L1 4: 0.75 and 0.25; square roots 0.866 and 0.5; times 512: 443 -> 255, 256 -> 255
+    d[0, 2] = 0.0
+    out = cvsift.rootsift_bytes(d)
+    assert out.dtype == np.uint8 and out[0, 0] == 255 and out[0, 1] == 255 and out[0, 2] == 0
+    e = np.full((1, 128), 1.0, np.float32)  # each 1/128: sqrt = 0.0884, times 512 = 45.25 -> 45
+    assert set(cvsift.rootsift_bytes(e)[0]) == {45}
+
+
+def test_one_detection_serves_every_threshold_of_the_sweep(tmp_path):
+    folder = _scene(tmp_path, n=2)
+    for name in ("0.jpg", "1.jpg"):
+        low = cvsift.detect(folder / name, 3200, 0.001, 8192)
+        assert np.all(np.diff(low.response) <= 0)  # strongest first
+        for t in (0.02 / 3, 0.004, 0.002):
+            direct = cvsift.detect(folder / name, 3200, t, 8192)
+            k1, d1 = cvsift.keypoints_at(low, t, 8192)
+            k2, d2 = cvsift.keypoints_at(direct, t, 8192)
+            assert len(k1) > 0 and np.array_equal(k1, k2) and np.array_equal(d1, d2)
+        k, _ = cvsift.keypoints_at(low, 0.001, 50)  # a cap keeps the strongest
+        assert len(k) == 50 and np.array_equal(k, low.keypoints[:50])
+
+
+def test_the_database_is_colmaps_own(tmp_path):
+    folder = _scene(tmp_path, n=3)
+    names = ["0.jpg", "1.jpg", "2.jpg"]
+    dets = cvsift.detections(folder, names, tmp_path / "cache", {n: n.replace(".", "_") for n in names}, 3200,
+                             0.001, 4096)
+    ro = pycolmap.ImageReaderOptions()
+    ro.camera_model = "RADIAL"
+    db_path = tmp_path / "database.db"
+    cvsift.write_database(db_path, folder, names, pycolmap.CameraMode.SINGLE, ro,
+                          lambda n: cvsift.keypoints_at(dets[n], 0.002, 4096))
+    db = pycolmap.Database.open(db_path)
+    try:
+        (cam,) = db.read_all_cameras()
+        assert cam.model_name == "RADIAL" and cam.has_prior_focal_length and (cam.width, cam.height) == (320, 240)
+        for im in db.read_all_images():
+            kp = db.read_keypoints(im.image_id)
+            want, _ = cvsift.keypoints_at(dets[im.name], 0.002, 4096)
+            assert np.array_equal(kp, want) and db.read_descriptors(im.image_id).data.dtype == np.uint8
+            assert 0.5 <= kp[:, 0].min() and kp[:, 0].max() <= 320 and kp[:, 1].max() <= 240  # COLMAP's +0.5 pixels
+    finally:
+        db.close()
+    mo = pycolmap.FeatureMatchingOptions()
+    mo.num_threads = 1
+    pycolmap.match_exhaustive(db_path, matching_options=mo, device=pycolmap.Device.cpu)
+    db = pycolmap.Database.open(db_path)
+    try:
+        assert db.num_verified_image_pairs() == 3 and db.num_inlier_matches() > 100  # COLMAP matches them
+    finally:
+        db.close()
+
+
+def test_detections_are_made_once_and_shared(tmp_path, monkeypatch):
+    folder = _scene(tmp_path, n=2)
+    calls = []
+    real = cvsift.detect
+    monkeypatch.setattr(cvsift, "detect", lambda *a: calls.append(a[0].name) or real(*a))
+    keys = {"0.jpg": "k0", "1.jpg": "k1"}
+    first = cvsift.detections(folder, ["0.jpg", "1.jpg"], tmp_path / "c", keys, 3200, 0.001, 1000, threads=2)
+    again = cvsift.detections(folder, ["0.jpg", "1.jpg"], tmp_path / "c", keys, 3200, 0.001, 1000)
+    assert sorted(calls) == ["0.jpg", "1.jpg"]  # the second run read the cache
+    assert all(np.array_equal(first[n].keypoints, again[n].keypoints) for n in keys)
+    (tmp_path / "c" / "k0.npz").write_bytes(b"damaged")
+    cvsift.detections(folder, ["0.jpg"], tmp_path / "c", keys, 3200, 0.001, 1000)
+    assert calls.count("0.jpg") == 2  # a damaged cache file costs a detection, nothing else
