@@ -96,3 +96,37 @@ def test_detections_are_made_once_and_shared(tmp_path, monkeypatch):
     (tmp_path / "c" / "k0.npz").write_bytes(b"damaged")
     cvsift.detections(folder, ["0.jpg"], tmp_path / "c", keys, 3200, 0.001, 1000)
     assert calls.count("0.jpg") == 2  # a damaged cache file costs a detection, nothing else
+
+
+def test_pairs_matched_in_chunks_give_the_database_of_one_call(tmp_path, monkeypatch):
+    """Issue 29: a long matching reports its progress, pair chunk by pair
+    chunk; each pair is matched and verified on its own, so the same."""
+    import shutil
+
+    from tiepoint.sfm import reconstruct as R
+
+    folder = _scene(tmp_path, n=4)
+    names = sorted(p.name for p in folder.iterdir())
+    dets = cvsift.detections(folder, names, tmp_path / "cache", {n: n for n in names}, 3200, 0.002, 2000)
+    ro = pycolmap.ImageReaderOptions()
+    one, many = tmp_path / "one.db", tmp_path / "many.db"
+    cvsift.write_database(one, folder, names, pycolmap.CameraMode.SINGLE, ro,
+                          lambda n: cvsift.keypoints_at(dets[n], 0.002, 2000))
+    shutil.copy(one, many)
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("\n".join(f"{a} {b}" for i, a in enumerate(names) for b in names[i + 1:]) + "\n")
+    R.match(one, "pairs", R.SfmOptions(), pairs)
+    said = []
+    monkeypatch.setattr(R, "MATCH_CHUNK", 2)
+    R.match(many, "pairs", R.SfmOptions(), pairs, progress=lambda d, t, s: said.append((d, t)))
+    assert said == [(2, 6), (4, 6), (6, 6)]
+
+    def geometries(path):
+        db = pycolmap.Database.open(path)
+        try:
+            ids, gs = db.read_two_view_geometries()
+            return {int(i): np.asarray(g.inlier_matches).tobytes() for i, g in zip(ids, gs)}, db.num_matches()
+        finally:
+            db.close()
+
+    assert geometries(one) == geometries(many) and geometries(one)[1] > 0

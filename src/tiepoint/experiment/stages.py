@@ -146,7 +146,7 @@ def extract(ctx: StageContext, spec: VariantSpec, seed: None = None, deps: Deps 
     return run_stage(v, "extract", key, check, work, ctx.log, spec.name)
 
 
-def _progress(ctx: StageContext, who: str, what: str, every: float = 30.0):
+def _progress(ctx: StageContext, who: str, what: str, every: float = 30.0, unit: str = "images"):
     """A progress line for a long stage, at most every ``every`` seconds:
     how far, and about how long is left at the pace so far."""
     said = [0.0]
@@ -156,7 +156,7 @@ def _progress(ctx: StageContext, who: str, what: str, every: float = 30.0):
             return
         said[0] = seconds
         left = seconds / max(done, 1) * (total - done)
-        ctx.log(f"  {who}: {what} {done}/{total} images, {seconds / max(done, 1):.1f} s each"
+        ctx.log(f"  {who}: {what} {done}/{total} {unit}, {seconds / max(done, 1):.2g} s each"
                 + (f", about {_duration(left)} left" if done < total else ""))
 
     return report
@@ -194,7 +194,7 @@ def match(ctx: StageContext, spec: VariantSpec, seed: None, deps: Deps) -> Stage
         db.clear_matches()
         db.clear_two_view_geometries()
         db.close()
-        R.match(v.database, matcher, sfm, pairs)
+        R.match(v.database, matcher, sfm, pairs, _progress(ctx, spec.name, "matching", unit="pairs"))
         f = R.feature_stats(v.database)
         ctx.log(f"  {spec.name}: {matcher} matching, {f.verified_pairs} verified pairs")
         return {"matcher": matcher, "verified_pairs": f.verified_pairs, "matches": f.matches}

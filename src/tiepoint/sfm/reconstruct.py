@@ -11,6 +11,7 @@ import math
 import re
 import shutil
 import time
+import uuid
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -279,9 +280,21 @@ def choose_matcher(names: list[str], has_gps: bool, requested: str = "auto") -> 
     return "retrieval"
 
 
-def match(database: Path, matcher: str, opts: SfmOptions, pairs: Path | None = None) -> None:
+#: pairs matched in one call where a progress line is wanted (a call's pairs are matched and verified each on
+#: its own, with its own seeded RANSAC, so the database is the same in one call or many)
+MATCH_CHUNK = 1000
+
+
+def match(database: Path, matcher: str, opts: SfmOptions, pairs: Path | None = None, progress=None) -> None:
     """Match and verify with COLMAP's ``matcher``, or (``matcher="pairs"``)
-    exactly the image pairs listed in the file ``pairs``."""
+    exactly the image pairs listed in the file ``pairs``; there, with
+    ``progress(done, total, seconds)``, in chunks of :data:`MATCH_CHUNK`
+    pairs, reported after each."""
+    if matcher == "pairs" and progress is not None:
+        lines = [ln for ln in Path(pairs).read_text().splitlines() if ln.strip()]
+        if len(lines) > MATCH_CHUNK:
+            _match_in_chunks(database, opts, lines, Path(pairs), progress)
+            return
     pycolmap.set_random_seed(opts.seed)
     mo = pycolmap.FeatureMatchingOptions()
     mo.num_threads = opts.threads
@@ -302,6 +315,18 @@ def match(database: Path, matcher: str, opts: SfmOptions, pairs: Path | None = N
         pycolmap.match_image_pairs(database, pairing_options=po, **kw)
     else:
         raise ValueError(f"unknown matcher {matcher!r}")
+
+
+def _match_in_chunks(database: Path, opts: SfmOptions, lines: list[str], pairs: Path, progress) -> None:
+    t0 = time.perf_counter()
+    chunk = pairs.with_name(f".{pairs.stem}-chunk-{uuid.uuid4().hex}.txt")
+    try:
+        for start in range(0, len(lines), MATCH_CHUNK):
+            chunk.write_text("\n".join(lines[start:start + MATCH_CHUNK]) + "\n")
+            match(database, "pairs", opts, chunk)
+            progress(min(start + MATCH_CHUNK, len(lines)), len(lines), time.perf_counter() - t0)
+    finally:
+        chunk.unlink(missing_ok=True)
 
 
 def has_gps(database: Path) -> bool:
