@@ -67,7 +67,7 @@ def neighbours(ws: Workspace, images: Path, names: list[str], sfm: R.SfmOptions,
 
 
 #: neighbours each image is matched with: by GPS (spatial), by appearance (retrieval)
-SPATIAL_NEIGHBOURS, RETRIEVAL_NEIGHBOURS = 20, 20
+SPATIAL_NEIGHBOURS, RETRIEVAL_NEIGHBOURS = 20, 20  # the defaults of SfmOptions.neighbours
 
 
 def shared_pairs(ws: Workspace, images: Path, names: list[str], sfm: R.SfmOptions, matcher: str,
@@ -77,16 +77,16 @@ def shared_pairs(ws: Workspace, images: Path, names: list[str], sfm: R.SfmOption
     neighbours (``retrieval``), or its next frames (``sequential``) and,
     with loop detection, the frames that look like it far apart in time."""
     if matcher == "spatial":
-        pairs = P.spatial(positions or {}, SPATIAL_NEIGHBOURS)
+        pairs = P.spatial(positions or {}, sfm.neighbours)
     elif matcher == "sequential":
         pairs = P.sequential(names, sfm.sequential_overlap)
         if sfm.loop_detection:
             order = {n: i for i, n in enumerate(P.frame_order(names))}
-            loops = [pr for pr in neighbours(ws, images, names, sfm, RETRIEVAL_NEIGHBOURS, log)
+            loops = [pr for pr in neighbours(ws, images, names, sfm, sfm.neighbours, log)
                      if abs(order[pr[0]] - order[pr[1]]) > sfm.sequential_overlap]
             pairs = sorted(set(pairs) | set(loops))
     else:
-        pairs = sorted(neighbours(ws, images, names, sfm, RETRIEVAL_NEIGHBOURS, log))
+        pairs = sorted(neighbours(ws, images, names, sfm, sfm.neighbours, log))
     path = ws.pairs(f"{matcher}-{fingerprint(pairs)}")
     if not path.is_file():
         P.write_pairs(path, pairs)

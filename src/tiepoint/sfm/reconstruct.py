@@ -72,6 +72,9 @@ class SfmOptions:
                           "frames, else retrieval (appearance neighbours from a vocabulary tree trained on the "
                           "images; the pairs are chosen once and shared by every variant)", choices=MATCHERS)
     sequential_overlap: int = option(10, "sequential matcher: neighbours per image", flag="--overlap", valid=Range(1))
+    #: spatial and retrieval matching: each image's nearest by GPS, or its most alike, matched with it
+    neighbours: int = option(20, "spatial and retrieval matchers (above 100 images): each image is matched with this "
+                             "many neighbours, by GPS or by appearance", valid=Range(1, 1000))
     threads: int = option(1, "threads per COLMAP call: 1 gives bit-identical results; more is faster for one "
                           "variant, but COLMAP's multi-threaded matching and bundle adjustment are not deterministic",
                           valid=Range(1, 1024))

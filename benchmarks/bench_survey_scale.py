@@ -1,0 +1,118 @@
+"""The experiment at survey resolution: what it costs per stage and per
+image, today's settings against faster ones, in the same run (docs/scale.md).
+
+    python benchmarks/bench_survey_scale.py SURVEY WORKDIR [--sizes 165] [--configs today,fast]
+        [--methods clahe --threshold 0.002] [--mapper global] [--jobs 2]
+
+SURVEY is a folder of GPS-tagged images (the bright renders of ``tiepoint
+demo WS --images 400 --image-size 2000x1500 --render-only``, or a real
+survey); a size N takes its first N images in name order (the first flight
+lines: a compact block).  Every size and configuration is a ``compare`` of
+the same variants with spatial matching (the pairs the GPS gives, at every
+size, so that sizes compare), in a workspace of its own; the figures per
+stage come from the stages' own records.  Configurations:
+
+* ``today``: the defaults of 22 December 2026 (COLMAP's SIFT from the first
+  octave -1, 8,192 features, 20 neighbours);
+* ``fast``: the levers this benchmark chose (--first-octave 0 on COLMAP's
+  SIFT, and --neighbours, --max-features as given);
+* ``opencv``: OpenCV's SIFT, one detection for the sweep (--extractor opencv);
+* ``octave0``, ``n12``, ``f4096``: one lever at a time.
+
+Prints one Markdown row per run, and the ratios against ``today`` of the
+same size; writes WORKDIR/scale.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from tiepoint.experiment.compare import Experiment  # tiepoint first: it loads zlib before pycolmap
+from tiepoint.experiment.options import ExperimentOptions
+from tiepoint.io.files import write_json
+from tiepoint.sfm.reconstruct import SfmOptions
+
+import pycolmap  # noqa: E402
+
+CONFIGS = {
+    "today": {},
+    "octave0": {"first_octave": 0},
+    "n12": {"neighbours": 12},
+    "f4096": {"max_features": 4096},
+    "opencv": {"extractor": "opencv"},
+}
+
+
+def stage_seconds(ws: Path) -> dict[str, float]:
+    """Summed recorded seconds per stage kind over every variant."""
+    out: dict[str, float] = {}
+    for rec in (ws / "variants").glob("*/stages.json"):
+        for name, r in json.loads(rec.read_text()).items():
+            kind = name.split("-")[0]
+            out[kind] = out.get(kind, 0.0) + float(r.get("seconds", 0.0))
+    return out
+
+
+def run(images: Path, names: list[str], ws: Path, sfm: SfmOptions, a) -> dict:
+    opts = ExperimentOptions(methods=[m for m in a.methods.split(",") if m], thresholds=[a.threshold], jobs=a.jobs,
+                             names=names, quality=False, georeference=False, sfm=sfm)
+    t = time.perf_counter()
+    doc = Experiment(images, ws, opts, log=lambda m: None).run(command="bench_survey_scale")
+    wall = time.perf_counter() - t
+    return {"wall": wall, "resumed": bool(doc["timing"].get("resumed")), "stages": stage_seconds(ws),
+            "variants": {v["name"]: {"registered": v["registered"], "points3D": v["points3D"], "images": v["images"],
+                                     "keypoints": v["keypoints"], "pairs": v["verified_pairs"]}
+                         for v in doc["variants"]}}
+
+
+def main(argv: list[str]) -> None:
+    from tiepoint.cli import add_camera_model
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("survey")
+    ap.add_argument("workdir")
+    ap.add_argument("--sizes", default="165")
+    ap.add_argument("--configs", default="today,fast")
+    ap.add_argument("--fast", default='{"first_octave": 0, "neighbours": 12}', help="the fast configuration (JSON)")
+    ap.add_argument("--methods", default="clahe")
+    ap.add_argument("--threshold", type=float, default=0.002)
+    ap.add_argument("--mapper", default="global")
+    ap.add_argument("--max-image-size", type=int, default=3200)
+    ap.add_argument("--jobs", type=int, default=2)
+    add_camera_model(ap)
+    a = ap.parse_args(argv)
+    pycolmap.logging.minloglevel = 2
+    images, work = Path(a.survey), Path(a.workdir)
+    configs = {**CONFIGS, "fast": json.loads(a.fast)}
+    every = sorted(p.name for p in images.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".tif", ".png"))
+    out_path = work / "scale.json"
+    out = json.loads(out_path.read_text()) if out_path.is_file() else {}
+    for size in (int(s) for s in a.sizes.split(",")):
+        names = every[:size]
+        for config in a.configs.split(","):
+            sfm = SfmOptions(max_image_size=a.max_image_size, matcher="spatial", mapper=a.mapper,
+                             camera_model=a.camera_model, **configs[config])
+            key = f"{size}-{config}"
+            out[key] = {"size": size, "config": config, "options": configs[config],
+                        **run(images, names, work / key, sfm, a)}
+            write_json(out_path, out)
+            r, base = out[key], out.get(f"{size}-today")
+            per = {k: v / size for k, v in r["stages"].items()}
+            said = " ".join(f"{k} {v:.1f}" for k, v in sorted(per.items()))
+            pts = {n: v["points3D"] for n, v in r["variants"].items()}
+            ratio = ""
+            if base and config != "today":
+                ratio = (f" | wall {r['wall'] / base['wall']:.2f}x today; points "
+                         + ", ".join(f"{n} {pts[n] / max(base['variants'][n]['points3D'], 1):.2f}" for n in pts))
+            print(f"| {size} | {config} | {r['wall']:.0f} s | {said} s/image | "
+                  + ", ".join(f"{n} {v['registered']:.0f}/{v['images']} {v['points3D']:.0f}" for n, v in
+                              r["variants"].items()) + ratio + " |", flush=True)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
