@@ -9,14 +9,15 @@ seeds agree.
 A rule is a measure of the sample to rank by (keypoints, inliers,
 tracks, tracks3, points3D, ...) behind a gate (registration per patch of
 the sample at least half the best's, or the images the verified matches
-connect).
+connect, ``connected``).  ``--truth`` takes the full runs from other
+studies of the same sets (a sample studied with ``tune_study.py --no-full``,
+e.g. in a window).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -42,12 +43,15 @@ def main(argv: list[str]) -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("studies", nargs="+")
     ap.add_argument("--universe", default="all", choices=("all", "plain", "nodsp-control"))
+    ap.add_argument("--truth", nargs="*", default=None, help="take the full runs from these studies instead "
+                    "(one per study, in order: a sample studied apart from its full runs, --no-full)")
     ap.add_argument("--gates", default="none,registered,registered_any")
     a = ap.parse_args(argv)
     table: dict[tuple[str, str], list] = {}
-    for study in a.studies:
+    for k, study in enumerate(a.studies):
         doc = json.loads((Path(study) / "study.json").read_text())
-        full = doc["full"]["variants"]
+        truth = json.loads((Path(a.truth[k]) / "study.json").read_text()) if a.truth else doc
+        full = truth["full"]["variants"]
         names = [c["name"] for c in doc["universe"]]
         if a.universe == "plain":
             names = [n for n in names if "+dsp" not in n]

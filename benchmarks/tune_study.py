@@ -5,7 +5,7 @@ choosing the score on some sets and checking it on others
 (docs/tune.md, "A score that sees noise").
 
     python benchmarks/tune_study.py IMAGES WORKDIR [--max-image-size 3200] [--seeds 0,1,2]
-        [--sample-image-size 0] [--universe default|small] [--jobs 2]
+        [--sample-image-size 0] [--window 1] [--universe default|small] [--jobs 2] [--no-full]
 
 Writes WORKDIR/study.json: per candidate its full run (registered images,
 3D points over the seeds with their spread, and the tracks of its verified
@@ -66,10 +66,10 @@ def universe(kind: str) -> list[Candidate]:
 
 
 def _sample_task(job: tuple) -> dict:
-    ctx, c, seed, sample = job
+    ctx, c, seed, sample, stages = job
     spec = VariantSpec(c.name, c.kind, ctx.images, c.pipeline, c.peak_threshold, dict(c.detector))
     t = time.perf_counter()
-    runs = S.run_steps(ctx, spec, S.plan(ctx, spec, only=("enhance", "extract", "match", "map")))
+    runs = S.run_steps(ctx, spec, S.plan(ctx, spec, only=stages))
     return {"name": c.name, **sample_measures(ctx.ws, c.name, seed, sample), "stage_seconds":
             {k: r.seconds for k, r in runs.items()}, "wall": time.perf_counter() - t}
 
@@ -85,12 +85,13 @@ def study_sample(images: Path, work: Path, cands: list[Candidate], seed: int, a)
     px = a.sample_image_size or min(a.max_image_size, drawn.side or a.max_image_size)
     eo = ExperimentOptions(names=drawn.sample.images, pairs=drawn.pairs_file, patches=drawn.sample.patches,
                            quality=False, georeference=False,
-                           jobs=1, sfm=replace(sfm, max_image_size=px), methods=[], thresholds=[])
+                           jobs=1, sfm=replace(sfm, max_image_size=px, window=a.window), methods=[], thresholds=[])
     ctx = StageContext.open(images, ws.tune, eo, lambda m: None, inside=ws.root)
     t = time.perf_counter()
     with process_pool(a.jobs, colmap_log=2) as pool:
-        rows = list(pool.map(_sample_task, [(ctx, c, seed, drawn.sample) for c in cands]))
-    return {"sample": {**drawn.sample.todict(), "image_size": px}, "wall": time.perf_counter() - t,
+        stages = ("enhance", "extract", "match") + (() if a.no_map else ("map",))
+        rows = list(pool.map(_sample_task, [(ctx, c, seed, drawn.sample, stages) for c in cands]))
+    return {"sample": {**drawn.sample.todict(), "image_size": px, "window": a.window}, "wall": time.perf_counter() - t,
             "rows": {r["name"]: r for r in rows}}
 
 
@@ -121,10 +122,13 @@ def main(argv: list[str]) -> None:
     ap.add_argument("--sample", type=int, default=0)
     ap.add_argument("--patch", type=int, default=8)
     ap.add_argument("--sample-image-size", type=int, default=0, help="0: the full run's own size")
+    ap.add_argument("--window", type=float, default=1.0, help="the sample's features in this centred share of "
+                    "each image's width and height (tune's default 0.5)")
     ap.add_argument("--universe", choices=("default", "small"), default="default")
     ap.add_argument("--full-repeats", type=int, default=3)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--no-full", action="store_true")
+    ap.add_argument("--no-map", action="store_true", help="no mapping of the samples (tune maps none)")
     add_camera_model(ap)
     a = ap.parse_args(argv)
     pycolmap.logging.minloglevel = 2

@@ -502,7 +502,7 @@ def test_video_frames(tmp_path):
     w.release()
     r = extract_frames(video, tmp_path / "f", every=5)
     assert r["read"] == 60 and r["written"] == 12
-    names = sorted(p.name for p in (tmp_path / "f").iterdir())
+    names = sorted(p.name for p in (tmp_path / "f").iterdir() if not p.name.startswith("."))
     assert names == r["names"] and names[0] == "frame_000000.jpg" and names[-1] == "frame_000055.jpg"
     r = extract_frames(video, tmp_path / "g", fps=6)
     assert r["every"] == 5

@@ -283,7 +283,7 @@ def test_a_survey_copied_again_or_moved_is_up_to_date(survey, tmp_path):
     first = Experiment(images, tmp_path / "ws", opts).run()
     assert all(v["run_colmap_seconds"] > 0 for v in first["variants"])
     records = _records(tmp_path / "ws")
-    assert set(records["clahe"]) == {"enhance", "quality", "extract", "match", "map-0"}
+    assert set(records["clahe"]) == {"enhance", "quality", "extract", "match", "tracks", "map-0"}
     shutil.rmtree(images)
     time.sleep(0.01)
     shutil.copytree(survey.dark, images, copy_function=shutil.copyfile)  # times not kept

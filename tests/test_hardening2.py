@@ -478,3 +478,101 @@ def test_enhance_into_a_read_only_folder_is_one_line_exit_2(tmp_path):
     out.chmod(0o755)
     lines = [x for x in r.stderr.splitlines() if x.startswith("tiepoint: ")]
     assert r.returncode == 2 and len(lines) == 1 and "cannot write there" in lines[0], r.stderr
+
+
+# ------------------------------------------------ 9. --jobs 1000
+
+
+def test_a_pool_is_never_larger_than_the_cores_the_work_or_the_memory(monkeypatch):
+    from tiepoint import runtime
+
+    monkeypatch.setattr(runtime, "cores", lambda: 2)
+    monkeypatch.setattr(runtime, "available_memory", lambda: 24 << 30)
+    assert runtime.pool_size(1000, 16) == 2  # the cores, not a thousand
+    assert runtime.pool_size(1000, 1) == 1  # one task: one process
+    assert runtime.pool_size(0, 0) == 1
+    monkeypatch.setattr(runtime, "cores", lambda: 64)
+    assert runtime.pool_size(1000, 100, 1 << 30) == 24  # what 24 GiB holds at 1 GiB each
+    assert runtime.pool_size(1000, 100, 1 << 40) == 1
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads a process's children from /proc (Linux)")
+def test_tune_with_a_thousand_jobs_starts_no_more_processes_than_the_cores(survey, tmp_path):
+    """Issue 27, item 9: ``tune --jobs 1000`` started 339 processes and took
+    the machine's memory; now at most the cores, counted while it runs."""
+    import time
+
+    from tiepoint.runtime import cores
+
+    cmd = [sys.executable, "-m", "tiepoint", "tune", str(survey.dark), str(tmp_path / "ws"), "--methods", "clahe",
+           "--sample", "6", "--patch", "3", "--no-refine", "--jobs", "1000"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    most = 0
+    while proc.poll() is None:
+        try:
+            children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+        except OSError:
+            break
+        most = max(most, len(children))
+        time.sleep(0.05)
+    assert proc.wait(timeout=600) == 0, proc.stderr.read()
+    assert 1 <= most <= cores() + 1  # the pool's processes (and the resource tracker)
+
+
+# ------------------------------------------------ frames: someone else's files
+
+
+def _video(path: Path, frames: int = 12) -> Path:
+    import cv2
+
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (160, 120))
+    texture = (np.random.default_rng(0).random((120, 400)) * 255).astype(np.uint8)
+    for i in range(frames):
+        w.write(cv2.cvtColor(np.ascontiguousarray(texture[:, i * 4:i * 4 + 160]), cv2.COLOR_GRAY2BGR))
+    w.release()
+    return path
+
+
+def test_frames_never_replace_a_file_they_did_not_write(tmp_path, capsys):
+    video = _video(tmp_path / "tunnel.avi")
+    out = tmp_path / "frames"
+    out.mkdir()
+    mine = out / "frame_000004.jpg"  # the user's own photo, with the name a frame would take
+    mine.write_bytes(b"my photo")
+    assert main(["frames", str(video), str(out), "--every", "2"]) == 2
+    lines = _err_lines(capsys)
+    assert len(lines) == 1 and "frame_000004.jpg" in lines[0] and "not written by tiepoint frames" in lines[0]
+    assert mine.read_bytes() == b"my photo" and [p.name for p in out.glob("*.jpg")] == ["frame_000004.jpg"]
+    mine.unlink()
+    assert main(["frames", str(video), str(out), "--every", "2"]) == 0
+    first = {p.name: _sha(p) for p in out.glob("*.jpg")}
+    assert len(first) == 6
+    assert main(["frames", str(video), str(out), "--every", "2"]) == 0  # its own frames: replaced, the same
+    assert {p.name: _sha(p) for p in out.glob("*.jpg")} == first
+    (out / "frame_000002.jpg").write_bytes(b"edited by hand")  # changed since: no longer the frame it wrote
+    assert main(["frames", str(video), str(out), "--every", "2"]) == 2
+    assert "frame_000002.jpg" in _err_lines(capsys)[-1] and (out / "frame_000002.jpg").read_bytes() == b"edited by hand"
+    assert main(["frames", str(video), str(out), "--every", "2", "--overwrite"]) == 0
+    assert {p.name: _sha(p) for p in out.glob("*.jpg")} == first
+    (out / "frame_000000.jpg").unlink()
+    os.symlink(tmp_path / "tunnel.avi", out / "frame_000000.jpg")  # a link in the way: refused, the video kept
+    assert main(["frames", str(video), str(out), "--every", "2"]) == 2
+    assert (tmp_path / "tunnel.avi").stat().st_size > 1000
+
+
+def test_frames_killed_before_its_record_is_confirmed_resume(tmp_path):
+    """A frame announced in the record but not confirmed (a run killed while
+    writing) is the command's own: the rerun replaces it."""
+    from tiepoint.io.video import FRAMES_RECORD, extract_frames
+
+    video = _video(tmp_path / "tunnel.avi")
+    out = tmp_path / "frames"
+    r = extract_frames(video, out, every=3)
+    record = json.loads((out / FRAMES_RECORD).read_text())
+    assert sorted(record["frames"]) == r["names"] and all(len(v) == 64 for v in record["frames"].values())
+    record["frames"] = {n: None for n in record["frames"]}  # as if killed after announcing them
+    (out / FRAMES_RECORD).write_text(json.dumps(record))
+    (out / r["names"][0]).write_bytes(b"half a frame")
+    again = extract_frames(video, out, every=3)
+    assert again["names"] == r["names"] and (out / r["names"][0]).read_bytes()[:2] == b"\xff\xd8"

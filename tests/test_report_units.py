@@ -392,38 +392,53 @@ def test_control_that_disagrees_with_its_prior_is_warned_of_in_both_outputs(tmp_
 
 def test_the_tune_ranking_is_one_table_in_the_report_tables_md_and_the_command_line(tmp_path):
     tuned = {"choice": {"name": "clahe", "pipeline": "clahe", "peak_threshold": 0.0066666667},
-             "ranking": [{"name": "clahe", "pipeline": "clahe", "peak_threshold": 0.0066666667, "registered": 12,
-                          "points3D": 1234, "score": 0.875, "keypoints": 20500, "observations": 4100, "passes": True},
-                         {"name": "original", "pipeline": "", "peak_threshold": 0.0066666667, "registered": 9,
-                          "points3D": 800, "score": 0.25, "keypoints": 9000, "observations": 2000, "passes": False}],
+             "ranking": [{"name": "clahe", "pipeline": "clahe", "peak_threshold": 0.0066666667, "connected": 12,
+                          "tracks3": 187.46, "score": 0.875, "keypoints": 20500, "passes": True},
+                         {"name": "original", "pipeline": "", "peak_threshold": 0.0066666667, "connected": 5,
+                          "tracks3": 40.0, "score": 0.25, "keypoints": 9000, "passes": False}],
              "sample": {"how": "gps", "images": [f"IMG_{i:04d}.jpg" for i in range(12)],
-                        "patches": [["IMG_0000.jpg"]] * 2, "pairs": 34, "of": 41}, "seconds": 118.6}
+                        "patches": [["IMG_0000.jpg"]] * 2, "pairs": 34, "of": 41}, "seconds": 118.6, "version": 7}
     check = {"choice": "clahe", "best": "clahe", "full_order": ["clahe", "original"], "spearman": 1.0,
              "choice_full_rank": 1}
     doc = _doc(tmp_path, tune=tuned, tune_check=check)
     text = _text(Path(build_report(_write(tmp_path, doc))).parent)
     md = results.tables_markdown(doc)
-    heads = ["Tune rank", "Candidate", "SIFT threshold", "Sample: registered", "Sample: keypoints",
-             "Sample: tie points", "Sample: 3D points", "Score", "Full run: rank"]
+    heads = ["Tune rank", "Candidate", "SIFT threshold", "Sample: joined", "Sample: keypoints",
+             "Sample: tracks (3+ images)", "Score", "Full run: rank"]
     assert "<tr>" + "".join(f"<th>{h}</th>" for h in heads) + "</tr>" in text
     assert "| " + " | ".join(heads) + " |" in md
-    assert "| 1 | clahe | 0.0066667 | 12 | 20,500 | 4,100 | 1,234 | 0.875 | 1 |" in md
+    assert "| 1 | clahe | 0.0066667 | 12 | 20,500 | 187.5 | 0.875 | 1 |" in md
     assert '<th>clahe</th><td class=\'n\' data-value="0.0066666667">0.0066667</td>' in text
-    said = "Sample: 12 of 41 images (gps: 2 patches of overlapping images, 34 pairs), 119 s. Ranked: those that"
+    said = ("Sample: 12 of 41 images (gps: 2 patches of overlapping images, 34 pairs), 119 s. Ranked: those whose "
+            "verified matches join")
     assert said in md and said in text
     verdict = ("Choice: clahe; best of the full runs: clahe; the choice came 1 of 2 in full; rank correlation "
                "(Spearman) of the full runs with the tune's order: 1.00.")
     assert verdict in md and html.escape(verdict) in text
     cli = results.tune_table(tuned)  # tiepoint tune prints this, without the full runs' column
-    assert cli[0] == "| " + " | ".join(heads[:-1]) + " |" and cli[3].startswith("| 2 | original | 0.0066667 | 9 |")
-    tuned["sample"]["image_size"] = 400  # a tune from 17 December on: the size of the sample's features
-    assert "34 pairs, features at up to 400 px), 119 s." in results.tune_sample(tuned)
-    tuned["sample"]["image_size"] = "400"
-    with pytest.raises(ReportError, match=r"tune\.sample\.image_size: "):
-        build_report(_write(tmp_path, _doc(tmp_path, tune=tuned, tune_check=check)))
+    assert cli[0] == "| " + " | ".join(heads[:-1]) + " |" and cli[3].startswith("| 2 | original | 0.0066667 | 5 |")
+    tuned["sample"].update(image_size=640, window=0.5)
+    assert ("34 pairs, read at up to 640 px, features in a centred window of 50 % of their width and height), "
+            "119 s.") in results.tune_sample(tuned)
+    for key, bad in (("image_size", "400"), ("window", "half")):
+        broken = json.loads(json.dumps(tuned))
+        broken["sample"][key] = bad
+        with pytest.raises(ReportError, match=rf"tune\.sample\.{key}: "):
+            build_report(_write(tmp_path, _doc(tmp_path, tune=broken, tune_check=check)))
+    for key, bad in (("connected", -1), ("tracks3", "many"), ("passes", "no")):
+        broken = json.loads(json.dumps(tuned))
+        broken["ranking"][1][key] = bad
+        with pytest.raises(ReportError, match=rf"tune\.ranking\[1\]\.{key}"):
+            build_report(_write(tmp_path, _doc(tmp_path, tune=broken)))
+    broken = dict(tuned, options=["top"])
+    with pytest.raises(ReportError, match=r"tune\.options: expected an object"):
+        build_report(_write(tmp_path, _doc(tmp_path, tune=broken)))
 
 
-def test_a_candidate_the_tune_did_not_map_reads_not_mapped_everywhere(tmp_path):
+def test_a_tune_of_an_earlier_version_still_reads(tmp_path):
+    """A workspace from before TUNE_VERSION 7 holds rankings by keypoints
+    behind registration, some candidates not mapped: the report still
+    reads, with a dash where a measure of today is missing."""
     row = lambda n, g, k: {"name": n, "pipeline": "" if n == "original" else n, "peak_threshold": 0.0066666667,
                            "registered": g, "points3D": None if g is None else 10 * g,
                            "score": None if g is None else 0.9, "keypoints": k,
@@ -432,24 +447,17 @@ def test_a_candidate_the_tune_did_not_map_reads_not_mapped_everywhere(tmp_path):
     tuned = {"choice": {"name": "clahe", "pipeline": "clahe", "peak_threshold": 0.0066666667},
              "ranking": [row("clahe", 12, 900), row("he", None, 800), row("original", None, 500)],
              "sample": {"how": "all", "images": ["a.jpg", "b.jpg", "c.jpg"], "patches": [["a.jpg"]], "pairs": 3,
-                        "of": 3}, "seconds": 5.0, "options": {"top": 1}}
+                        "of": 3}, "seconds": 5.0, "options": {"top": 1}, "version": 6}
     doc = _doc(tmp_path, tune=tuned)
     md = results.tables_markdown(doc)
     text = _text(Path(build_report(_write(tmp_path, doc))).parent)
-    assert "| 2 | he | 0.0066667 | not mapped | 800 | – | – | – |" in md
-    assert "<th>he</th><td class='n' data-value=\"0.0066666667\">0.0066667</td><td class='n' data-value=\"null\">" \
-           "not mapped</td>" in text
-    said = ("The sample was mapped for 1 of the 3 candidates: with those, the others (not mapped) could not change "
-            "the choice, the next 1 or the best lowered threshold")
+    assert "| 2 | he | 0.0066667 | – | 800 | – | – |" in md
+    said = ("Ranked: those that register at least 50 % of the images the best one registers in the sample, by the "
+            "keypoints they detect per sample image, then the rest.")
     assert said in md and said in text
-    for key, bad, where in (("mapped", "no", "tune.ranking[1].mapped"),
-                            ("registered", -1, "tune.ranking[1].registered")):
-        broken = json.loads(json.dumps(tuned))
-        broken["ranking"][1][key] = bad
-        with pytest.raises(ReportError, match=where.replace(".", r"\.").replace("[", r"\[").replace("]", r"\]")):
-            build_report(_write(tmp_path, _doc(tmp_path, tune=broken)))
-    broken = dict(tuned, options=["top"])
-    with pytest.raises(ReportError, match=r"tune\.options: expected an object"):
+    broken = json.loads(json.dumps(tuned))
+    broken["ranking"][1]["registered"] = -1
+    with pytest.raises(ReportError, match=r"tune\.ranking\[1\]\.registered"):
         build_report(_write(tmp_path, _doc(tmp_path, tune=broken)))
 
 

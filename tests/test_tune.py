@@ -13,8 +13,7 @@ import pycolmap
 import pytest
 
 from tiepoint.experiment.tune import (Candidate, NoAnswer, Sample, answered, choose_sample, first_round,
-                                      full_candidates, gate_status, needs, rank, refine_needs, sample_image_size,
-                                      second_round, spearman, to_map)
+                                      full_candidates, rank, sample_image_size, second_round, spearman)
 from tiepoint.sfm import pairs as P
 
 pycolmap.logging.minloglevel = 2
@@ -88,104 +87,36 @@ def test_small_sets_are_sampled_whole():
     assert s.how == "all" and s.images == sorted(names) and len(s.pairs) == 45
 
 
-def test_rank_gates_on_registration_then_orders_by_keypoints():
-    rows = [{"name": "a", "registered": 10, "keypoints": 1000, "observations": 900},
-            {"name": "b", "registered": 12, "keypoints": 700, "observations": 2000},  # the most tie points
-            {"name": "c", "registered": 12, "keypoints": 800, "observations": 400},
-            {"name": "d", "registered": 0, "keypoints": 0, "observations": 0},
-            {"name": "e", "registered": 5, "keypoints": 5000, "observations": 5000},  # 5 < 0.5 x 12: fails the gate
-            {"name": "f", "registered": 6, "keypoints": 300, "observations": 100}]  # half: passes
+def test_rank_gates_on_the_joined_images_then_orders_by_tracks():
+    rows = [{"name": "a", "connected": 10, "tracks3": 50.0, "keypoints": 900},
+            {"name": "b", "connected": 12, "tracks3": 30.0, "keypoints": 2000},  # the most keypoints that pass
+            {"name": "c", "connected": 12, "tracks3": 40.0, "keypoints": 400},
+            {"name": "d", "connected": 0, "tracks3": 0.0, "keypoints": 0},
+            {"name": "e", "connected": 5, "tracks3": 99.0, "keypoints": 5000},  # 5 < 0.5 x 12: fails the gate
+            {"name": "f", "connected": 6, "tracks3": 10.0, "keypoints": 100}]  # half: passes
     ranked = rank(rows)
-    assert [r["name"] for r in ranked] == ["a", "c", "b", "f", "e", "d"]  # keypoints x observations: b, a, c
+    assert [r["name"] for r in ranked] == ["a", "c", "b", "f", "e", "d"]  # by keypoints it would be b, a, c
     assert [r["passes"] for r in ranked] == [True, True, True, True, False, False]
     scores = [r["score"] for r in ranked]
     assert scores == sorted(scores, reverse=True) and scores[-1] == 0 and scores[0] <= 1
-    assert ranked[0]["score"] == pytest.approx((1 + 1000 / 5000) / 2)  # by hand: 0.6
-    assert ranked[1]["score"] == pytest.approx((1 + 800 / 5000) / 2)
-    assert ranked[4]["score"] == pytest.approx(0.5)  # the most keypoints, but below the gate
-    tie = rank([{"name": n, "registered": 5, "keypoints": 10, "observations": 10} for n in "xy"])
+    assert ranked[0]["score"] == pytest.approx((1 + 50 / 99) / 2)  # by hand: 0.7525
+    assert ranked[1]["score"] == pytest.approx((1 + 40 / 99) / 2)
+    assert ranked[4]["score"] == pytest.approx(0.5)  # the most tracks, but its matches do not hold together
+    tie = rank([{"name": n, "connected": 5, "tracks3": 10.0, "keypoints": 10} for n in "xy"])
     assert [r["name"] for r in tie] == ["x", "y"]  # ties keep the candidates' order
-    tie = rank([{"name": n, "registered": 5, "keypoints": 10, "observations": o} for n, o in (("x", 10), ("y", 11))])
-    assert [r["name"] for r in tie] == ["y", "x"]  # equal keypoints: the more tie points first
+    tie = rank([{"name": n, "connected": 5, "tracks3": 10.0, "keypoints": k} for n, k in (("x", 10), ("y", 11))])
+    assert [r["name"] for r in tie] == ["y", "x"]  # equal tracks: the more keypoints first
+    few = rank([{"name": "x", "connected": 2, "tracks3": 10.0, "keypoints": 1}])
+    assert few[0]["passes"] is False  # two images joined are not a reconstruction: the gate wants 3
 
 
-def _rows(*specs):
-    """Rows of name, keypoints, registered (None: not mapped), pipeline."""
-    return [{"name": n, "keypoints": k, "registered": g, "observations": None if g is None else 10 * g,
-             "pipeline": p, "peak_threshold": 0.0067} for n, k, g, p in specs]
-
-
-def test_gate_status_by_hand():
-    # a sample of 10 images, a gate of half: 5 or more passes whatever the rest register, and so does 3 of 6 only
-    # once every row is mapped
-    rows = _rows(("a", 9, 5, ""), ("b", 8, 4, ""), ("c", 7, None, ""), ("d", 6, 1, ""))
-    assert gate_status(rows, 10) == [True, None, None, False]  # d: 1 < 0.5 x 5, the best mapped so far
-    rows[2]["registered"] = 9  # c maps: b (4 < 4.5) now fails; a still passes
-    assert gate_status(rows, 10) == [True, False, True, False]
-    small = _rows(("a", 9, 2, ""), ("b", 8, None, ""))
-    assert gate_status(small, 4) == [None, None]  # 2 of a 4-image sample is half, but fewer than 3 is no answer
-    small[1]["registered"] = 0
-    assert gate_status(small, 4) == [True, False]  # all mapped: the gate is half of the best (2), 1
-
-
-def test_to_map_asks_only_for_what_decides_the_places_by_hand():
-    first = [(lambda r: True, 1)]
-    rows = _rows(("a", 100, None, "x"), ("b", 90, None, ""), ("c", 80, None, "x"))
-    assert to_map(rows, 10, first) == [0]  # the most keypoints: its gate first
-    rows[0]["registered"] = 10
-    assert to_map(rows, 10, first) == []  # it passes whatever the others register: the first place is a's
-    rows[0]["registered"] = 4  # open: 4 of 10 passes only if nothing registers 9 or more
-    assert to_map(rows, 10, first) == [1]  # so the next by keypoints is mapped
-    rows[1]["registered"] = 10
-    assert to_map(rows, 10, first) == []  # a fails (4 < 5) and b passes: b is first
-    assert rank(rows)[0]["name"] == "b" and rank(rows)[-1]["name"] == "a"
-    # two places among the enhancements: c must be mapped; the threshold row b does not count
-    assert to_map(rows, 10, [(lambda r: bool(r["pipeline"]), 2)]) == [2]
-    tie = _rows(("a", 100, 10, ""), ("b", 100, None, ""))
-    assert to_map(tie, 10, first) == [1]  # equal keypoints go by tie points: both are mapped
-
-
-def test_rank_places_rows_not_mapped_by_keypoints_as_if_they_passed():
-    rows = _rows(("a", 100, 10, ""), ("b", 120, None, ""), ("c", 110, 2, ""), ("d", 90, None, ""))
-    ranked = rank(rows)
-    assert [r["name"] for r in ranked] == ["b", "a", "d", "c"]  # c fails the gate (2 < 5)
-    assert ranked[0]["passes"] is None and ranked[0]["score"] is None
-    assert ranked[1]["score"] == pytest.approx((1 + 100 / 120) / 2)  # strength against every row's keypoints
-
-
-def test_a_mapped_row_whose_pass_is_still_open_claims_neither():
-    # 8 images, the original not mapped: c1's 3 passes the best mapped (6) but not the 7 the original may register
-    rows = _rows(("c3", 400, 4, ""), ("c4", 400, 2, ""), ("c1", 300, 3, ""), ("c2", 200, 6, "p"),
-                 ("original", 100, None, ""))
-    got = {r["name"]: (r["passes"], r["score"] is None) for r in rank([dict(r) for r in rows], 8)}
-    assert got == {"c3": (True, False), "c2": (True, False), "c1": (None, True), "c4": (False, False),
-                   "original": (None, True)}
-    assert rank([dict(r) for r in rows])[1]["passes"] is True  # without the sample's size: judged on the mapped
-
-
-def test_mapping_what_to_map_asks_gives_the_places_of_mapping_everything():
-    """Against the rule itself (every row mapped, :func:`rank`), on 3,000
-    seeded random rankings with ties in keypoints and in registration:
-    mapping only what :func:`to_map` asks for, in its order, gives the same
-    candidates in the places each need names, and maps fewer on about half."""
-    rng = np.random.default_rng(5)
-    fewer = 0
-    for trial in range(3000):
-        m, images, top = int(rng.integers(2, 13)), int(rng.integers(3, 17)), int(rng.integers(1, 4))
-        full = [{"name": "original" if i == 0 else f"c{i}", "keypoints": float(rng.integers(0, 8)) * 100,
-                 "registered": int(rng.integers(0, images + 1)), "observations": int(rng.integers(0, 50)),
-                 "pipeline": "" if i == 0 or rng.random() < 0.4 else "p", "peak_threshold": 0.0067
-                 if rng.random() < 0.6 else 0.001} for i in range(m)]
-        wanted = needs(top) + refine_needs(0.0067)
-        lazy = [{**r, "registered": None, "observations": None} for r in full]
-        while (ask := to_map(lazy, images, wanted)):
-            lazy[ask[0]] = dict(full[ask[0]])
-        done = rank([dict(r) for r in full])
-        got = rank([dict(r) for r in lazy])
-        for accepts, k in wanted:
-            assert [r["name"] for r in got if accepts(r)][:k] == [r["name"] for r in done if accepts(r)][:k], trial
-        fewer += sum(r["registered"] is None for r in lazy) > 0
-    assert fewer > 1000  # not a test that mapping everything would pass alone (1,455 of the 3,000 here)
+def test_noise_keypoints_lose_to_tracks():
+    """The failure the rule replaces (issue 26): on a night scene the
+    candidate that amplifies noise most detects the most keypoints and
+    matches least.  Keypoints put it first; tracks put it last."""
+    rows = [{"name": "noisy", "connected": 12, "tracks3": 8.0, "keypoints": 9333},
+            {"name": "clean", "connected": 12, "tracks3": 24.0, "keypoints": 3100}]
+    assert [r["name"] for r in rank(rows)] == ["clean", "noisy"]
 
 
 def test_keypoints_count_over_every_sample_image():
@@ -236,13 +167,25 @@ def test_candidates_and_the_refine_round():
     assert {"he", "clahe", "amce", "proposed"} <= set(names)
     wide = first_round("wide")
     assert len(wide) > len(first) + 5 and len({(c.pipeline, c.peak_threshold) for c in wide}) == len(wide)
-    ranked = [{"name": "amce", "pipeline": "p-amce", "peak_threshold": first[0].peak_threshold},
+    base = first[0].peak_threshold
+    ranked = [{"name": "amce", "pipeline": "p-amce", "peak_threshold": base},
               {"name": "sift-0.001", "pipeline": "", "peak_threshold": 0.001},
-              {"name": "clahe", "pipeline": "p-clahe", "peak_threshold": first[0].peak_threshold},
-              {"name": "original", "pipeline": "", "peak_threshold": first[0].peak_threshold}]
-    extra = [c.name for c in second_round(ranked, first, first[0].peak_threshold)]
-    assert extra[0] == "amce+sift-0.001" and "amce-clahe-first" in extra and "clahe+sift-0.001" in extra
-    assert "clahe-clip2" in extra
+              {"name": "clahe", "pipeline": "p-clahe", "peak_threshold": base},
+              {"name": "original", "pipeline": "", "peak_threshold": base}]
+    extra = second_round(ranked, first, base)
+    by = {c.name: c for c in extra}
+    assert [c.name for c in extra][:3] == ["amce+sift-0.001", "amce+dsp", "amce+sift-0.001+dsp"]
+    assert by["amce+sift-0.001+dsp"] == Candidate("amce+sift-0.001+dsp", "p-amce", 0.001, (("dsp", True),))
+    assert by["sift-0.001+dsp"] == Candidate("sift-0.001+dsp", "", 0.001, (("dsp", True),))  # the control's too
+    assert {"clahe+sift-0.001", "clahe+dsp", "clahe+sift-0.001+dsp", "amce-clahe-first", "clahe-clip2"} <= set(by)
+    assert not any("octave0" in n or "half" in n for n in by)  # small images: not tried (they lost there)
+    large = {c.name: c for c in second_round(ranked, first, base, size=1600)}
+    assert large["amce+octave0"].detector == (("first_octave", 0),)
+    assert large["amce+half"].detector == (("max_image_size", 800),)
+    # where the original's own threshold beats the sweep: no lowered threshold, DSP-SIFT still
+    flat = [ranked[3], ranked[0], ranked[2], ranked[1]]
+    names = [c.name for c in second_round(flat, first, base)]
+    assert "original+dsp" in names and not any("+sift-" in n for n in names)
     with pytest.raises(ValueError, match="unknown method"):
         first_round(methods=["sharpen"])
 
@@ -255,16 +198,11 @@ def test_full_candidates_are_the_original_the_top_and_the_control():
     assert [c["name"] for c in full_candidates(doc, 3)] == ["original", "amce+sift-0.001", "amce", "sift-0.001"]
 
 
-def test_sample_image_size_is_half_the_full_runs_within_bounds():
-    assert sample_image_size(3200) == 1600  # the default run, images of unknown size: 1600 px
-    assert sample_image_size(3200, 6000) == 1600  # a 24 MP camera at the default run
-    assert sample_image_size(800, 4272) == 400  # copr's validation: COLMAP reads them at 800 px
-    assert sample_image_size(3200, 500) == 256  # lom: 250 px would be below the floor
-    assert sample_image_size(3200, 640) == 320  # the demo survey
-    assert sample_image_size(1000) == 500
-    assert sample_image_size(400) == 256  # not below the floor
-    assert sample_image_size(3200, 200) == 200  # nor above the size the full run reads them at
-    assert sample_image_size(180) == 180
+def test_the_sample_is_read_as_the_full_run_reads_the_images():
+    assert sample_image_size(3200) == 3200  # images of unknown size: the full run's limit
+    assert sample_image_size(3200, 6000) == 3200  # a 24 MP camera at the default run
+    assert sample_image_size(800, 4272) == 800  # copr's validation: COLMAP reads them at 800 px
+    assert sample_image_size(3200, 500) == 500  # lom: their own size (COLMAP never enlarges)
 
 
 def test_long_side_reads_headers_and_passes_over_what_it_cannot_read(tmp_path):
@@ -279,11 +217,11 @@ def test_long_side_reads_headers_and_passes_over_what_it_cannot_read(tmp_path):
     assert long_side(tmp_path, ["broken.jpg"]) is None
 
 
-def test_a_ranking_where_nothing_reconstructed_is_no_answer():
+def test_a_ranking_where_nothing_joined_is_no_answer():
     sample = Sample("all", [list("abcd")], [])
-    answered([{"registered": 0}, {"registered": 3}], sample)  # one model of three images: an answer
+    answered([{"connected": 0}, {"connected": 3}], sample)  # three images joined: an answer
     with pytest.raises(NoAnswer, match="at best 2 of its 4 images"):
-        answered([{"registered": 2}, {"registered": 0}], sample)
+        answered([{"connected": 2}, {"connected": 0}], sample)
 
 
 def test_spearman_by_hand():
@@ -304,78 +242,82 @@ def _tune(survey_dark, ws, *extra):
 def test_tune_ranks_a_survey_where_the_answer_is_known(survey, tmp_path):
     """On the dark survey CLAHE beats the dark originals (as the full
     experiment shows) and darkening them further (gamma 3) loses every
-    image."""
-    # --top 9: every candidate's sample is mapped but the original's, which is not among the first places
-    r = subprocess.run(_tune(survey.dark, tmp_path / "ws", "--json", "--top", "9"), capture_output=True, text=True,
-                       timeout=900)
+    image; with one process or two, and resumed, the same ranking."""
+    r = subprocess.run(_tune(survey.dark, tmp_path / "ws", "--json"), capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr
     doc = json.loads(r.stdout)
     assert doc == json.loads((tmp_path / "ws" / "tune.json").read_text())
     order = [x["name"] for x in doc["ranking"]]
     assert order[0] == "clahe" and order[-1] == "dim" and order.index("clahe") < order.index("original")
     assert doc["choice"]["name"] == "clahe" and doc["choice"]["pipeline"].startswith("clahe")
-    assert all(x["mapped"] for x in doc["ranking"] if x["name"] != "original") and doc["ranking"][-1]["registered"] < 3
+    assert doc["ranking"][-1]["connected"] < 3 and doc["ranking"][-1]["passes"] is False
+    assert doc["ranking"][0]["connected"] >= 4 and doc["ranking"][0]["tracks3"] > doc["ranking"][-1]["tracks3"]
     assert len(doc["sample"]["images"]) == 8 and doc["sample"]["of"] == 12 and doc["seconds"] > 0
     assert doc["warnings"] == []  # a few hundred keypoints per image, far from --max-features
     assert "choice: clahe" in r.stderr and "SIFT peak threshold" in r.stderr
-    # the default maps only what can change the choice, the next two and the control: the same places
-    lazy = subprocess.run(_tune(survey.dark, tmp_path / "lazy", "--json", "--jobs", "2"), capture_output=True,
-                          text=True, timeout=900)
-    assert lazy.returncode == 0, lazy.stderr
-    fewer = json.loads(lazy.stdout)
-    places = lambda d: ([x["name"] for x in d["ranking"] if x["name"] != "original"][:2],
-                        next(x["name"] for x in d["ranking"] if not x["pipeline"] and x["name"] != "original"))
-    assert fewer["choice"] == doc["choice"] and places(fewer) == places(doc)
-    assert not all(x["mapped"] for x in fewer["ranking"]) and "candidates mapped on the sample; not" in lazy.stderr
-    mapped = lambda d: sum(bool(x["mapped"]) for x in d["ranking"])
-    assert mapped(fewer) < mapped(doc) and {"features", "mapping"} <= set(fewer["stage_seconds"])
-    # the same answer where every mapping is already on disk (from --top 9): the ranking takes only what it asks for
+    assert not list((tmp_path / "ws" / "tune" / "variants").glob("*/sparse*"))  # nothing is mapped
+    two = subprocess.run(_tune(survey.dark, tmp_path / "two", "--json", "--jobs", "2"), capture_output=True,
+                         text=True, timeout=900)
+    assert two.returncode == 0, two.stderr
+    measures = lambda d: [{k: x[k] for k in ("name", "connected", "tracks3", "keypoints", "score")}
+                          for x in d["ranking"]]
+    assert measures(json.loads(two.stdout)) == measures(doc)
     again = subprocess.run(_tune(survey.dark, tmp_path / "ws", "--json"), capture_output=True, text=True,
                            timeout=900)
     assert again.returncode == 0, again.stderr
-    strip = lambda d: [{k: v for k, v in x.items()} for x in d["ranking"]]
-    assert strip(json.loads(again.stdout)) == strip(fewer)
+    assert json.loads(again.stdout)["ranking"] == doc["ranking"]
 
 
 @pytest.mark.slow
-def test_sample_features_are_taken_at_the_sample_image_size(survey, tmp_path):
-    """The survey's 640 x 480 images: at the default the sample is read at
-    half their size, 320 px; --sample-image-size 640 reads it whole, and
-    every candidate finds more features (COLMAP keeps the cameras and
-    keypoints in the images' own pixels)."""
+def test_the_sample_reads_the_images_whole_and_takes_features_in_a_window(survey, tmp_path):
+    """The survey's 640 x 480 images: the sample reads them as the full run
+    does (640 px) and takes features in the centred window of half their
+    width and height, with the cap scaled by its area; --sample-window 1
+    takes the whole image."""
     cmd = [sys.executable, "-m", "tiepoint", "tune", str(survey.dark), str(tmp_path / "ws"), "--methods", "clahe",
            "--sample", "4", "--patch", "4", "--no-refine", "--jobs", "2", "--json"]
     small = subprocess.run(cmd, capture_output=True, text=True, timeout=900)  # the default
     assert small.returncode == 0, small.stderr
     doc = json.loads(small.stdout)
-    assert doc["sample"]["image_size"] == 320 and "features at up to 320 px" in small.stderr
+    assert doc["sample"]["image_size"] == 640 and doc["sample"]["window"] == 0.5
+    assert "read at up to 640 px, features in a centred window of 50 % of their width and height" in small.stderr
     assert doc["options"]["sfm"]["max_image_size"] == 3200  # what the full run would use is kept
     assert len(doc["ranking"]) == 5
-    whole = subprocess.run(cmd[:5] + [str(tmp_path / "whole")] + cmd[6:] + ["--sample-image-size", "640"],
+    db = pycolmap.Database.open(tmp_path / "ws" / "tune" / "variants" / "clahe" / "database.db")
+    try:
+        cams = {c.camera_id: c for c in db.read_all_cameras()}
+        for im in db.read_all_images():
+            cam = cams[im.camera_id]
+            assert (cam.width, cam.height) == (640, 480)  # the whole image's camera
+            xy = np.asarray(db.read_keypoints(im.image_id))[:, :2]
+            assert len(xy) and xy[:, 0].min() >= 160 and xy[:, 0].max() <= 480  # inside the window
+            assert xy[:, 1].min() >= 120 and xy[:, 1].max() <= 360
+    finally:
+        db.close()
+    whole = subprocess.run(cmd[:5] + [str(tmp_path / "whole")] + cmd[6:] + ["--sample-window", "1"],
                            capture_output=True, text=True, timeout=900)
     assert whole.returncode == 0, whole.stderr
     full = json.loads(whole.stdout)
-    assert full["sample"]["image_size"] == 640
     kp = lambda d: {r["name"]: r["keypoints"] for r in d["ranking"]}
-    assert all(kp(doc)[n] < kp(full)[n] for n in kp(doc))  # a quarter of the pixels, fewer features
-    bad = subprocess.run(cmd + ["--sample-image-size", "-5"], capture_output=True, text=True, timeout=60)
-    assert bad.returncode == 2 and "sample-image-size" in bad.stderr
-    for px in ("63", "3201"):  # below SIFT's use, or above the full run's own size
-        out = subprocess.run(cmd + ["--sample-image-size", px], capture_output=True, text=True, timeout=60)
-        assert out.returncode == 2 and f"from 64 px to the full run's --max-image-size (3200), not {px}" in out.stderr
-    # 64 px: SIFT finds too little for any candidate to reconstruct; a clear failure, not an arbitrary choice,
-    # and the 320 px run's tune.json in the same workspace goes, since it answers for other options
+    assert all(kp(doc)[n] < kp(full)[n] for n in kp(doc))  # a quarter of the frame, fewer features
+    for flag, value, why in (("--sample-image-size", "-5", "sample-image-size"),
+                             ("--sample-image-size", "3201", "from 64 px to the full run's --max-image-size (3200)"),
+                             ("--sample-window", "0.05", "sample-window"), ("--sample-window", "1.5", "sample-window")):
+        out = subprocess.run(cmd + [flag, value], capture_output=True, text=True, timeout=60)
+        assert out.returncode == 2 and why in out.stderr, (flag, value, out.stderr)
+    # 64 px: SIFT finds too little for any candidate's matches to hold together; a clear failure, not an
+    # arbitrary choice, and the earlier run's tune.json in the same workspace goes, since it answers for other options
     assert (tmp_path / "ws" / "tune.json").exists()
     none = subprocess.run(cmd + ["--sample-image-size", "64"], capture_output=True, text=True, timeout=900)
-    assert none.returncode == 1 and "no candidate reconstructed the sample" in none.stderr
+    assert none.returncode == 1 and "no candidate's verified matches joined the sample" in none.stderr
     assert none.stdout == "" and not (tmp_path / "ws" / "tune.json").exists()
     # a --max-features the sample's features reach: the ranking is flagged, in the log and in tune.json
-    capped = subprocess.run(cmd + ["--max-features", "64"], capture_output=True, text=True, timeout=900)
+    capped = subprocess.run(cmd + ["--max-features", "256"], capture_output=True, text=True, timeout=900)
     assert capped.returncode == 0, capped.stderr
     flagged = json.loads(capped.stdout)
     assert flagged["warnings"] and "near the extraction's limit" in flagged["warnings"][0]
     assert "tune: warning: the sample's features are near the extraction's limit" in capped.stderr
-    assert all(r["keypoints"] <= 2 * 64 for r in flagged["ranking"])  # the limit, with second orientations
+    assert all(r["keypoints"] <= 2 * 64 for r in flagged["ranking"])  # the window's cap, 256 / 4, with orientations
 
 
 def _pool_workers(pid):
@@ -397,7 +339,7 @@ def test_a_sample_process_killed_ends_the_tune_in_one_line_and_it_resumes(survey
     killer would): exit 1 with a one-line reason, not a traceback; the rerun
     finishes with the ranking of a run never disturbed."""
     ws = tmp_path / "ws"
-    cmd = _tune(survey.dark, ws, "--top", "9", "--jobs", "2", "--json")
+    cmd = _tune(survey.dark, ws, "--jobs", "2", "--json")
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 300
     while time.time() < deadline and proc.poll() is None and not list((ws / "tune" / "variants").glob("*/stages.json")):
@@ -411,35 +353,34 @@ def test_a_sample_process_killed_ends_the_tune_in_one_line_and_it_resumes(survey
     assert "Traceback" not in err and not (ws / "tune.json").exists()
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert again.returncode == 0, again.stderr
-    clean = subprocess.run(_tune(survey.dark, tmp_path / "clean", "--top", "9", "--json"), capture_output=True,
-                           text=True, timeout=900)
-    pick = lambda r: [(x["name"], x["registered"], x["keypoints"]) for x in json.loads(r.stdout)["ranking"]]
+    clean = subprocess.run(_tune(survey.dark, tmp_path / "clean", "--json"), capture_output=True, text=True,
+                           timeout=900)
+    pick = lambda r: [(x["name"], x["connected"], x["tracks3"]) for x in json.loads(r.stdout)["ranking"]]
     assert pick(again) == pick(clean)
 
 
 @pytest.mark.slow
 def test_killed_tune_resumes_to_the_same_ranking(survey, tmp_path):
     ws = tmp_path / "ws"
-    proc = subprocess.Popen(_tune(survey.dark, ws, "--top", "9"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    proc = subprocess.Popen(_tune(survey.dark, ws), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
     deadline = time.time() + 600
-    done = lambda: [p for p in (ws / "tune" / "variants").glob("*/stages.json") if "map-0" in p.read_text()]
+    done = lambda: [p for p in (ws / "tune" / "variants").glob("*/stages.json") if '"match"' in p.read_text()]
     while time.time() < deadline and len(done()) < 2 and proc.poll() is None:
         time.sleep(0.1)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
-    finished = {p.parent.name: json.loads(p.read_text())["map-0"] for p in done()}
+    finished = {p.parent.name: json.loads(p.read_text())["match"] for p in done()}
     assert finished and not (ws / "tune.json").exists()
-    r = subprocess.run(_tune(survey.dark, ws, "--json", "--top", "9"), capture_output=True, text=True, timeout=900)
+    r = subprocess.run(_tune(survey.dark, ws, "--json"), capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr
     doc = json.loads(r.stdout)
     for name, rec in finished.items():  # finished candidates were not redone
-        assert json.loads((ws / "tune" / "variants" / name / "stages.json").read_text())["map-0"] == rec
-    clean = subprocess.run(_tune(survey.dark, tmp_path / "clean", "--json", "--top", "9"), capture_output=True,
-                           text=True,
+        assert json.loads((ws / "tune" / "variants" / name / "stages.json").read_text())["match"] == rec
+    clean = subprocess.run(_tune(survey.dark, tmp_path / "clean", "--json"), capture_output=True, text=True,
                            timeout=900)
-    assert [(x["name"], x["registered"], x["points3D"]) for x in doc["ranking"]] == \
-        [(x["name"], x["registered"], x["points3D"]) for x in json.loads(clean.stdout)["ranking"]]
+    assert [(x["name"], x["connected"], x["tracks3"]) for x in doc["ranking"]] == \
+        [(x["name"], x["connected"], x["tracks3"]) for x in json.loads(clean.stdout)["ranking"]]
 
 
 @pytest.mark.slow

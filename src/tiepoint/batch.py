@@ -38,7 +38,7 @@ import time
 from concurrent.futures import as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterable
+from typing import TYPE_CHECKING, Any, Iterable
 
 import numpy as np
 
@@ -60,6 +60,8 @@ STATE_DIR = ".tiepoint"
 class BatchError(Exception):
     """A batch that cannot start (bad options or paths, refused or busy
     destination) or cannot record what it did; one line."""
+
+    exit_status = 2  # the command line's: it cannot run as given
 
 
 def plan(src: Path, dst: Path, not_read: list[str] | None = None,

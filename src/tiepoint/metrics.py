@@ -336,3 +336,23 @@ def format_metrics(m: dict) -> str:
         if k in m:
             lines.append(f"{k:<14}{format_number(m[k]):>14}")
     return "\n".join(lines) + "\n"
+
+
+def format_results(results: list[tuple[str, dict]], form: str = "text", one: bool = False) -> str:
+    """The measures of images (name, :func:`metrics` result) as
+    ``tiepoint metrics`` prints them: ``json`` (one object where ``one``
+    image was asked for, else a list; ``inf`` as ``"inf"``), ``csv``, or
+    text (a table of rows for several, a column per image for one)."""
+    import json
+
+    from .io.files import strict_json
+
+    if form == "json":
+        return json.dumps(strict_json(results[0][1] if one else [{"image": n, **m} for n, m in results]),
+                          indent=2) + "\n"
+    if not results:
+        return ""
+    if form == "csv" or len(results) > 1:
+        rows = [metrics_row(n, m) for n, m in results]
+        return format_csv(rows) if form == "csv" else format_table(rows)
+    return format_metrics(results[0][1])

@@ -40,8 +40,18 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _os_reason(e: OSError) -> str:
-    return f"{e.filename}: {e.strerror}" if e.filename and e.strerror else str(e)
+def exit_status(e: BaseException) -> int | None:
+    """The exit status of an error a command lets through: the library's
+    errors say theirs (``exit_status``: 1 the work failed, 2 the command
+    line cannot run as given), a bad value (ValueError) and a folder in use
+    are the command line's, an OSError (disk full, permissions, a folder
+    gone) the work's; None for anything else, a bug, which shows its
+    traceback."""
+    if hasattr(e, "exit_status"):
+        return int(e.exit_status)
+    if isinstance(e, (UsageError, FolderInUse, ValueError)):
+        return 2
+    return 1 if isinstance(e, OSError) else None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -56,12 +66,12 @@ def main(argv: list[str] | None = None) -> int:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 1
-    except (UsageError, FolderInUse) as e:
-        print(f"tiepoint: {printable(e)}", file=sys.stderr)
-        return 2
-    except OSError as e:  # disk full, permissions, a folder gone: the work failed, in one line
-        print(f"tiepoint: {printable(_os_reason(e))}", file=sys.stderr)
-        return 1
+    except Exception as e:
+        status = exit_status(e)
+        if status is None:
+            raise
+        reason = f"{e.filename}: {e.strerror}" if isinstance(e, OSError) and e.filename and e.strerror else str(e)
+        print(f"tiepoint: {printable(reason)}", file=sys.stderr)
     return status
 
 

@@ -6,11 +6,21 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
-from .common import (OVERWRITE_HELP, POSITIVE_FLOAT, UsageError, add_dense_options, add_fields, add_geo_options,
-                     add_sfm_options, add_tune_options, check_names, command, dense_options, from_args, geo_options,
-                     output_folder, pipelines, quiet_colmap, scheduler, sfm_options, tables_and_report, tune_options)
+from ..batch import preflight, run_batch
+from ..experiment.compare import Experiment
+from ..experiment.options import ExperimentOptions, control_thresholds
+from ..experiment.results import TUNE_RANKED_BY, tune_choice, tune_sample, tune_table
+from ..experiment.tune import AUTO_REPEATS, auto_compare, tune
+from ..io.files import strict_json, writable_folder
+from ..experiment.tune import TuneOptions
+from ..geo.service import GeoOptions
+from ..sfm.reconstruct import SfmOptions
+from .common import (OVERWRITE_HELP, POSITIVE_FLOAT, add_dense_options, add_fields, add_geo_options, add_sfm_options,
+                     check_names, command, command_line, dense_options, from_args, pipelines, quiet_colmap,
+                     tables_and_report, tune_options)
 
 COMPARE = """\
   tiepoint compare lom/sofa/low ws-sofa --methods clahe,proposed \\
@@ -31,9 +41,6 @@ TUNE = """\
 
 
 def add(sub) -> None:
-    from ..experiment.options import ExperimentOptions
-    from ..experiment.results import TUNE_RANKED_BY
-
     c = command(sub, "compare", "reconstruct original, enhanced and control variants and compare",
                 "Reconstruct the images with COLMAP as they are, after each enhancement, and with a lowered SIFT "
                 "threshold (the control), with identical options and seeds; write models, PLY clouds, results.json "
@@ -47,35 +54,29 @@ def add(sub) -> None:
     auto.add_argument("--auto", action="store_true",
                       help="tune on a sample first, then reconstruct in full only the original, the best --top "
                            "candidates and the threshold control")
-    add_tune_options(auto)
+    add_fields(auto, TuneOptions)
     ctl = c.add_mutually_exclusive_group()
     ctl.add_argument("--sweep", help="SIFT thresholds of the control sweep (default 0.004,0.002,0.001)")
     ctl.add_argument("--threshold", type=POSITIVE_FLOAT, help="one fixed control threshold instead of a sweep")
     ctl.add_argument("--no-control", action="store_true", help="run no threshold control (not recommended)")
-    c.add_argument("--reference-images", help="a reference set with the same file names (e.g. normal-light twins)")
-    c.add_argument("--reference-model", help="a COLMAP model to measure camera pose errors against")
     add_fields(c, ExperimentOptions)
     c.set_defaults(repeats=None)  # 1, or with --auto the finalists' AUTO_REPEATS (their verdict has its spread)
     add_geo_options(c)
     c.add_argument("--no-report", action="store_true", help="skip report.html")
     c.add_argument("--dense", action="store_true", help="a dense cloud and Poisson mesh of every variant")
-    c.add_argument("--scheduler", metavar="ADDRESS", type=scheduler,
-                   help="run every variant's stages as tasks on a Dask distributed cluster (tcp://host:8786; the "
-                        "workers must see the same file system paths); the results are those of a local run")
     add_sfm_options(c)
     add_dense_options(c)
     c.set_defaults(func=run_compare)
     tn = command(sub, "tune", "choose the enhancement and SIFT threshold for a survey from a sample",
                  "Rank candidate preparations of the images (the original, a SIFT threshold sweep, every registry "
-                 "method, their parameter neighbours and enhancement with a lowered threshold) by how well a sample "
-                 f"of them reconstructs with COLMAP ({TUNE_RANKED_BY}), with the options a full run would use, but "
-                 "features at --sample-image-size; write WORKSPACE/tune.json. A second run resumes. The score "
-                 "predicts the sparse reconstruction, not dense points.", TUNE)
+                 "method, and for the best their parameter neighbours, a lowered threshold and DSP-SIFT) by how "
+                 f"their verified matches on a sample hold together ({TUNE_RANKED_BY}), with the full run's options; "
+                 "write WORKSPACE/tune.json. A second run resumes.", TUNE)
     tn.add_argument("images", help="folder of original images")
     tn.add_argument("workspace", help="output folder (tune.json, and the sample's reconstructions in tune/)")
     tn.add_argument("--methods", help="comma-separated registry methods to try (default: every one)")
     tn.add_argument("--pipeline", action="append", metavar="NAME=PIPELINE", help="an extra candidate")
-    add_tune_options(tn)
+    add_fields(tn, TuneOptions)
     tn.add_argument("--write", metavar="DIR",
                     help="write the chosen enhancement of every image to DIR (metadata kept and checked)")
     tn.add_argument("--overwrite", action="store_true", help="with --write: " + OVERWRITE_HELP)
@@ -84,94 +85,43 @@ def add(sub) -> None:
     tn.set_defaults(func=run_tune)
 
 
-def _floats(text: str) -> list[float]:
-    try:
-        return [float(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise UsageError(f"expected comma-separated numbers, got {text!r}") from None
-
-
 def experiment_options(args: argparse.Namespace):
-    from ..experiment.options import DEFAULT_SWEEP, ExperimentOptions
-
-    if args.no_control:
-        thresholds: list[float] = []
-    elif args.threshold is not None:
-        thresholds = [args.threshold]
-    else:
-        thresholds = _floats(args.sweep) if args.sweep else list(DEFAULT_SWEEP)
     methods = [m.strip() for m in (args.methods if args.methods is not None else "clahe,proposed").split(",")
                if m.strip()]
-    geo = geo_options(args)
-    return from_args(ExperimentOptions, args, methods=methods, pipelines=pipelines(args), thresholds=thresholds,
+    geo = from_args(GeoOptions, args)
+    return from_args(ExperimentOptions, args, methods=methods, pipelines=pipelines(args),
+                     thresholds=control_thresholds(args.sweep, args.threshold, args.no_control),
                      dense=dense_options(args) if args.dense else None, gcp=Path(args.gcp) if args.gcp else None,
                      check=check_names(args), check_auto=args.check_auto or "corners", geo_max_error=geo.max_error,
                      gcp_mode=geo.mode, gcp_std_xy=geo.std_xy, gcp_std_z=geo.std_z, crs=geo.crs,
-                     reference_images=Path(args.reference_images) if args.reference_images else None,
-                     reference_model=Path(args.reference_model) if args.reference_model else None,
-                     jpeg_quality=args.quality, jobs=args.jobs, sfm=sfm_options(args), scheduler=args.scheduler)
+                     jpeg_quality=args.quality, jobs=args.jobs, sfm=from_args(SfmOptions, args))
 
 
 def run_compare(args: argparse.Namespace) -> int:
-    from ..experiment.compare import Experiment
-    from ..experiment.options import ExperimentError, WorkFailed
-    from ..experiment.tune import auto_compare
-
     quiet_colmap(args.verbose)
-    command_line = " ".join(["tiepoint"] + sys.argv[1:])
-    try:
-        opts = experiment_options(args)
-        if args.auto and args.repeats is None:
-            from dataclasses import replace
-
-            from ..experiment.tune import AUTO_REPEATS
-
-            opts = replace(opts, repeats=AUTO_REPEATS)
-        if args.auto:
-            auto_compare(args.images, args.workspace, opts, tune_options(args, opts.sfm), args.top, command_line)
-        else:
-            Experiment(args.images, args.workspace, opts).run(command=command_line)
-    except (ExperimentError, ValueError) as e:
-        return _failed(e, isinstance(e, WorkFailed))
+    opts = experiment_options(args)
+    if args.auto:
+        if args.repeats is None:
+            opts = replace(opts, repeats=AUTO_REPEATS)  # checked again: the seeds they take
+        auto_compare(args.images, args.workspace, opts, tune_options(args, opts.sfm), args.top, command_line())
+    else:
+        Experiment(args.images, args.workspace, opts).run(command=command_line())
     return tables_and_report(Path(args.workspace), args.no_report)
 
 
-def _failed(e: Exception, work: bool) -> int:
-    from ..text import printable
-
-    print(f"tiepoint: {printable(e)}", file=sys.stderr)
-    return 1 if work else 2
-
-
 def run_tune(args: argparse.Namespace) -> int:
-    from ..batch import BatchError, preflight, run_batch
-    from ..experiment.options import ExperimentError, WorkFailed
-    from ..experiment.results import tune_choice, tune_sample, tune_table
-    from ..experiment.tune import tune
-    from ..io.files import strict_json
-
     quiet_colmap(args.verbose)
-    if args.write:
-        output_folder(Path(args.write), "--write")
-        try:  # refused now, not after the tune
-            preflight(args.images, args.write, args.overwrite)
-        except BatchError as e:
-            raise UsageError(str(e)) from None
-    try:
-        doc = tune(args.images, args.workspace, tune_options(args, sfm_options(args)))
-    except (ExperimentError, ValueError) as e:
-        return _failed(e, isinstance(e, WorkFailed))
+    if args.write:  # refused now, not after the tune
+        writable_folder(args.write, "--write")
+        preflight(args.images, args.write, args.overwrite)
+    doc = tune(args.images, args.workspace, tune_options(args, from_args(SfmOptions, args)))
     print(json.dumps(strict_json(doc), indent=2) if args.json else "\n".join([tune_sample(doc), ""] + tune_table(doc)))
     c, status = doc["choice"], 0
     if args.write and not c["pipeline"]:
         print(f"the images are best as they are: nothing written to {args.write}", file=sys.stderr)
     elif args.write:
-        try:
-            s = run_batch(args.images, args.write, c["pipeline"], quality=args.quality, jobs=args.jobs,
-                          verify="first", overwrite=args.overwrite)
-        except BatchError as e:
-            print(f"tiepoint: {e}", file=sys.stderr)
-            return 2
+        s = run_batch(args.images, args.write, c["pipeline"], quality=args.quality, jobs=args.jobs, verify="first",
+                      overwrite=args.overwrite)
         print(f"{s.done} written, {s.skipped} up to date, {s.failed} failed to {args.write}", file=sys.stderr)
         status = 1 if s.failed else 0
     print(tune_choice(c), file=sys.stderr)

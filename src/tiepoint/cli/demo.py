@@ -6,7 +6,10 @@ import argparse
 import sys
 from pathlib import Path
 
-from .common import UsageError, add_camera_model, add_fields, command, from_args, output_folder, quiet_colmap
+from ..batch import progress_bar
+from ..io.files import writable_folder
+from ..survey.demo import DemoOptions, run_demo
+from .common import add_camera_model, add_fields, command, command_line, from_args, quiet_colmap
 
 EXAMPLES = """\
   tiepoint demo                  # renders a survey and runs the experiment in ./tiepoint-demo
@@ -20,8 +23,6 @@ EXAMPLES = """\
 
 
 def add(sub) -> None:
-    from ..survey.demo import DemoOptions
-
     dm = command(sub, "demo", "render the built-in synthetic survey and run the experiment on it",
                  "Render a synthetic survey (dark, vignetted, noisy images; their bright twins; true poses; control "
                  "targets) into WORKSPACE/survey and run the experiment on it: original, CLAHE, the proposed method "
@@ -34,12 +35,8 @@ def add(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..batch import progress_bar
-    from ..survey.demo import DemoError, DemoOptions, run_demo
-
     quiet_colmap(args.verbose)
-    root = Path(args.workspace)
-    output_folder(root, "workspace")
+    writable_folder(args.workspace, "workspace")
     bars: list = []  # a bar on a terminal, made when the rendering starts; elsewhere the library's log lines
 
     def progress(done: int, total: int) -> None:
@@ -48,10 +45,8 @@ def run(args: argparse.Namespace) -> int:
         bars[0].update(1)
 
     try:
-        demo = run_demo(root, from_args(DemoOptions, args), camera_model=args.camera_model,
-                        command=" ".join(["tiepoint"] + sys.argv[1:]), progress=progress if sys.stderr.isatty() else None)
-    except (DemoError, ValueError) as e:
-        raise UsageError(str(e)) from None
+        demo = run_demo(Path(args.workspace), from_args(DemoOptions, args), camera_model=args.camera_model,
+                        command=command_line(), progress=progress if sys.stderr.isatty() else None)
     finally:
         for bar in bars:
             bar.close()

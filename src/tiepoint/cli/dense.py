@@ -8,7 +8,13 @@ import json
 import sys
 from pathlib import Path
 
-from .common import (JOBS, UsageError, add_dense_options, command, dense_options, output_folder, quiet_colmap,
+from ..experiment.compare import densify
+from ..experiment.workspace import Workspace
+from ..io.files import strict_json, writable_folder
+from ..report.html import build_report
+from ..sfm.dense import dense_reconstruct, summary
+from ..sfm.reconstruct import MAPPERS
+from .common import (JOBS, UsageError, add_dense_options, command, command_line, dense_options, quiet_colmap,
                      tables_and_report)
 
 DENSE = """\
@@ -22,8 +28,6 @@ REPORT = """\
 
 
 def add(sub) -> None:
-    from ..sfm.reconstruct import MAPPERS
-
     dn = command(sub, "dense", "dense clouds and Poisson meshes of an experiment's models (CPU)",
                  "Undistort, compute a depth and normal map per image on the CPU (plane sweep with NCC, coarse to "
                  "fine, checked against the neighbours' maps), fuse them with COLMAP's stereo fusion and mesh the "
@@ -49,55 +53,28 @@ def add(sub) -> None:
 
 
 def run_dense(args: argparse.Namespace) -> int:
-    from ..experiment.compare import densify
-    from ..experiment.options import ExperimentError, WorkFailed
-    from ..experiment.workspace import Workspace
-    from ..io.files import strict_json
-    from ..sfm.dense import DenseError, dense_reconstruct
-    from ..text import printable
-
     quiet_colmap(args.verbose)
     target = Path(args.workspace)
     if not target.is_dir():
         raise UsageError(f"{target}: no such folder (an experiment workspace or a COLMAP model)")
-    try:
-        dopts = dense_options(args, jobs=args.jobs or 1)
-        if Workspace(target).experiment.is_file():
-            densify(target, dopts, args.mapper, bool(args.jobs), " ".join(["tiepoint"] + sys.argv[1:]))
-            return tables_and_report(target, args.no_report)
-        if not args.images:
-            raise UsageError(f"{target}: not an experiment workspace (no experiment.json); for a COLMAP model "
-                             "give --images")
-        for option, folder in (("--images", args.images), ("--colour-images", args.colour_images)):
-            if folder and not Path(folder).is_dir():
-                raise UsageError(f"{option} {folder}: not a folder")
-        output_folder(Path(args.out), "--out")
-        res = dense_reconstruct(target, Path(args.images), Path(args.colour_images or args.images), Path(args.out),
-                                dopts, log=lambda m: print(m, file=sys.stderr))
-    except (DenseError, WorkFailed) as e:
-        print(f"tiepoint: {printable(e)}", file=sys.stderr)
-        return 1
-    except (ExperimentError, ValueError) as e:
-        raise UsageError(str(e)) from None
-    if args.json:
-        print(json.dumps(strict_json(res), indent=2))
-    else:
-        print(f"{res['dense_points']} dense points from {res['dense_images']} images; mesh {res['mesh_vertices']} "
-              f"vertices, {res['mesh_faces']} faces; {res['dense_seconds']:.1f} s\ncloud: {res['paths']['cloud']}"
-              + (f"\nmesh: {res['paths']['mesh']}" if "mesh" in res["paths"] else ""))
+    dopts = dense_options(args, jobs=args.jobs or 1)
+    if Workspace(target).experiment.is_file():
+        densify(target, dopts, args.mapper, bool(args.jobs), command_line())
+        return tables_and_report(target, args.no_report)
+    if not args.images:
+        raise UsageError(f"{target}: not an experiment workspace (no experiment.json); for a COLMAP model give --images")
+    for option, folder in (("--images", args.images), ("--colour-images", args.colour_images)):
+        if folder and not Path(folder).is_dir():
+            raise UsageError(f"{option} {folder}: not a folder")
+    writable_folder(args.out, "--out")
+    res = dense_reconstruct(target, Path(args.images), Path(args.colour_images or args.images), Path(args.out), dopts,
+                            log=lambda m: print(m, file=sys.stderr))
+    print(json.dumps(strict_json(res), indent=2) if args.json else summary(res))
     return 0
 
 
 def run_report(args: argparse.Namespace) -> int:
-    from ..report.html import build_report
-    from ..report.schema import ReportError
-
     if not Path(args.workspace, "results.json").is_file():
-        print(f"tiepoint: {args.workspace}: no results.json (run tiepoint compare first)", file=sys.stderr)
-        return 2
-    try:
-        print(build_report(args.workspace))
-    except ReportError as e:
-        print(f"tiepoint: {e}", file=sys.stderr)
-        return 2
+        raise UsageError(f"{args.workspace}: no results.json (run tiepoint compare first)")
+    print(build_report(args.workspace))
     return 0

@@ -7,7 +7,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from .common import SEED, UsageError, add_geo_options, check_names, command, geo_options, output_folder
+from ..geo.products import georeference_model, summary
+from ..geo.service import GeoOptions
+from .common import SEED, add_geo_options, check_names, command, from_args
 
 EXAMPLES = """\
   tiepoint georeference ws/variants/original/sparse/0/0 gcp_list.txt --images photos/ --out geo/
@@ -33,60 +35,12 @@ def add(sub) -> None:
     gr.set_defaults(func=run)
 
 
-def _inputs(args: argparse.Namespace):
-    """The model and its control, checked before any work (UsageError)."""
-    from ..geo.service import Control
-    from ..sfm.reconstruct import read_model
-
-    out = Path(args.out)
-    output_folder(out, "--out")
-    model_in = Path(args.model).resolve()
-    if model_in == (out / "model").resolve() or (out / "model").resolve() in model_in.parents:
-        raise UsageError(f"--out {out}: its model/ is the input model {args.model}, which would be replaced; "
-                         "choose another output folder")
-    if args.images and not Path(args.images).is_dir():
-        raise UsageError(f"--images {args.images}: not a folder")
-    if args.gcp_list is None and not args.images:
-        raise UsageError("without a GCP_LIST, --images is needed: the model is georeferenced to their EXIF GPS")
-    try:
-        rec = read_model(args.model)
-    except ValueError as e:
-        raise UsageError(f"{args.model}: not a COLMAP model ({e})") from None
-    images = Path(args.images) if args.images else None
-    names = sorted(rec.image(i).name for i in rec.reg_image_ids())
-    try:
-        control = Control.load(Path(args.gcp_list) if args.gcp_list else None, check_names(args),
-                               args.check_auto or "corners", args.seed, images,
-                               [n for n in names if images is not None and (images / n).is_file()],
-                               gps=args.gcp_list is None)
-    except ValueError as e:
-        raise UsageError(str(e)) from None
-    for w in (control.gcp.warnings if control.gcp is not None else control.gps_warnings):
-        print(f"tiepoint: warning: {w}", file=sys.stderr)
-    return out, rec, images, control
-
-
 def run(args: argparse.Namespace) -> int:
-    from ..geo.georeference import GeoError
-    from ..geo.products import georeference_folder, summary
-    from ..runtime import FolderInUse, FolderLock
-    from ..text import printable
-
-    out, rec, images, control = _inputs(args)
-    out.mkdir(parents=True, exist_ok=True)
-    try:
-        lock = FolderLock(out).acquire()  # one run at a time per output folder
-    except FolderInUse as e:
-        raise UsageError(printable(e)) from None
-    try:
-        fitted, record = georeference_folder(rec, control, out, images, geo_options(args), args.seed)
-    except GeoError as e:
-        print(f"tiepoint: {e}", file=sys.stderr)
-        return 1
-    except ValueError as e:
-        raise UsageError(str(e)) from None
-    finally:
-        lock.release()
+    out = Path(args.out)
+    fitted, control, record = georeference_model(
+        Path(args.model), Path(args.gcp_list) if args.gcp_list else None, Path(args.images) if args.images else None,
+        out, check_names(args), args.check_auto or "corners", from_args(GeoOptions, args), args.seed,
+        warn=lambda w: print(f"tiepoint: warning: {w}", file=sys.stderr))
     acc = fitted.accuracy if fitted.accuracy is not None else fitted.record
     if acc.get("warning"):
         print(f"tiepoint: warning: {acc['warning']}", file=sys.stderr)

@@ -7,9 +7,18 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
-from .common import SEED, UsageError, add_fields, command, from_args, output_folder, params
+from ..batch import BatchOptions, measure_files, run_batch
+from ..degrade import DEGRADATIONS, resolve_degradation
+from ..degrade import describe as describe_degradations
+from ..io.files import writable_folder
+from ..io.video import FrameOptions, extract_frames
+from ..methods import methods, resolve
+from ..methods.registry import describe
+from ..metrics import format_results
+from .common import SEED, UsageError, add_fields, command, from_args, key_values
 
 ENHANCE = """\
   tiepoint enhance IMG_0022.jpg out/IMG_0022.jpg --method proposed
@@ -41,10 +50,6 @@ METHODS = """\
 
 
 def add(sub) -> None:
-    from ..batch import BatchOptions
-    from ..degrade import DEGRADATIONS, describe
-    from ..io.video import FrameOptions
-
     e = command(sub, "enhance", "enhance an image or a folder", "Enhance an image file or every image in a folder "
                 "(sub-folders mirrored). Outputs keep the input's format, bit depth, size, pixel layout and "
                 "metadata; a camera RAW (DNG, CR2, NEF, ARW ...) is developed to a 16-bit TIFF that keeps its "
@@ -80,7 +85,7 @@ def add(sub) -> None:
                 "first paper does, or as a camera takes them at night; outputs keep the input's format and "
                 "metadata, and a second run resumes. Noise is seeded per file from --seed and the file's name.",
                 DEGRADE)
-    d.epilog = describe() + d.epilog
+    d.epilog = describe_degradations() + d.epilog
     d.add_argument("input")
     d.add_argument("output")
     d.add_argument("--kind", choices=tuple(DEGRADATIONS), default="lowlight", help="the degradation")
@@ -96,46 +101,29 @@ def add(sub) -> None:
 
 
 def _batch(args: argparse.Namespace, pipeline, say: str = "") -> int:
-    from dataclasses import asdict
-
-    from ..batch import BatchError, BatchOptions, run_batch
-
-    try:
-        s = run_batch(args.input, args.output, pipeline, **asdict(from_args(BatchOptions, args)))
-    except BatchError as e:
-        print(f"tiepoint: {e}", file=sys.stderr)
-        return 2
+    s = run_batch(args.input, args.output, pipeline, **asdict(from_args(BatchOptions, args)))
     if getattr(args, "json", False):
         print(json.dumps(s.todict(), indent=2))
     print(f"{s.done} written, {s.skipped} up to date, {s.failed} failed" + say.format(s=s), file=sys.stderr)
     return 1 if s.failed else 0
 
 
-def run_enhance(args: argparse.Namespace) -> int:
-    from ..methods import resolve
-
+def _input(args: argparse.Namespace) -> None:
     if not Path(args.input).exists():
         raise UsageError(f"{args.input}: no such file or folder")
-    try:
-        pipeline = str(resolve(args.method, **params(args.param)))
-    except ValueError as e:
-        raise UsageError(str(e)) from None
+
+
+def run_enhance(args: argparse.Namespace) -> int:
+    _input(args)
+    pipeline = str(resolve(args.method, **key_values(args.param)))
     if not args.json:
         print(f"pipeline: {pipeline}", file=sys.stderr)
     return _batch(args, pipeline, ", {s.not_read} not read in {s.seconds:.1f} s ({s.executor})")
 
 
 def run_frames(args: argparse.Namespace) -> int:
-    from dataclasses import asdict
-
-    from ..io.video import FrameOptions, VideoError, extract_frames
-
-    output_folder(Path(args.output), "output")
-    try:
-        r = extract_frames(args.video, args.output, **asdict(from_args(FrameOptions, args)))
-    except VideoError as e:
-        print(f"tiepoint: {e}", file=sys.stderr)
-        return 2
+    writable_folder(args.output, "output")
+    r = extract_frames(args.video, args.output, **asdict(from_args(FrameOptions, args)))
     if args.json:
         print(json.dumps(r, indent=2))
     print(f"{r['written']} frames written ({r['dropped_blurred']} blurred dropped) of {r['read']} read",
@@ -144,44 +132,22 @@ def run_frames(args: argparse.Namespace) -> int:
 
 
 def run_metrics(args: argparse.Namespace) -> int:
-    from ..batch import MetricsError, measure_files
-    from ..io.files import strict_json
-    from ..metrics import format_csv, format_metrics, format_table, metrics_row
-
-    try:
-        results, problems, lonely = measure_files(Path(args.original), Path(args.enhanced) if args.enhanced else None,
-                                                  edges=not args.no_edges)
-    except MetricsError as e:
-        raise UsageError(str(e)) from None
+    results, problems, lonely = measure_files(Path(args.original), Path(args.enhanced) if args.enhanced else None,
+                                              edges=not args.no_edges)
     for line in problems:
         print(f"tiepoint: {line}", file=sys.stderr)
-    if args.json:
-        one = len(results) == 1 and not Path(args.original).is_dir()
-        print(json.dumps(strict_json(results[0][1] if one else [{"image": n, **m} for n, m in results]), indent=2))
-    elif results and (args.csv or len(results) > 1):
-        rows = [metrics_row(n, m) for n, m in results]
-        sys.stdout.write(format_csv(rows) if args.csv else format_table(rows))
-    elif results:
-        sys.stdout.write(format_metrics(results[0][1]))
+    form = "json" if args.json else "csv" if args.csv else "text"
+    sys.stdout.write(format_results(results, form, one=len(results) == 1 and not Path(args.original).is_dir()))
     if lonely:
         print(f"tiepoint: {lonely} image(s) without a partner of the same name", file=sys.stderr)
     return 1 if problems else 0
 
 
 def run_degrade(args: argparse.Namespace) -> int:
-    from ..degrade import resolve_degradation
-
-    if not Path(args.input).exists():
-        raise UsageError(f"{args.input}: no such file or folder")
-    try:
-        return _batch(args, resolve_degradation(args.kind, params(args.param), args.seed))
-    except ValueError as e:
-        raise UsageError(str(e)) from None
+    _input(args)
+    return _batch(args, resolve_degradation(args.kind, key_values(args.param), args.seed))
 
 
 def run_methods(args: argparse.Namespace) -> int:
-    from ..methods import methods
-    from ..methods.registry import describe
-
     print(json.dumps(methods(), indent=2) if args.json else describe())
     return 0

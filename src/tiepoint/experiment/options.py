@@ -14,6 +14,7 @@ from ..geo.georeference import MODES as GCP_MODES
 from ..methods import METHODS, resolve
 from ..methods.registry import Range
 from ..options import option
+from ..runtime import scheduler_address
 from ..sfm import reconstruct as R
 from ..sfm.dense import DenseOptions
 
@@ -22,6 +23,8 @@ DEFAULT_SWEEP = (0.004, 0.002, 0.001)
 
 class ExperimentError(Exception):
     """An experiment that cannot run as asked (bad inputs or options)."""
+
+    exit_status = 2  # the command line's: it cannot run as given
 
 
 #: what a run says where one of its processes was killed (by hand, or by the kernel for memory)
@@ -32,14 +35,17 @@ PROCESS_DIED = ("a process running the variants died (killed by a signal, or by 
 class WorkFailed(ExperimentError):
     """An experiment that ran and failed (a stage's work, not its inputs)."""
 
+    exit_status = 1  # the work failed
+
 
 @dataclass
 class ExperimentOptions:
     methods: list[str] = field(default_factory=lambda: ["clahe", "proposed"])
     pipelines: dict[str, str] = field(default_factory=dict)
     thresholds: list[float] = field(default_factory=lambda: list(DEFAULT_SWEEP))
-    reference_images: Path | None = None
-    reference_model: Path | None = None
+    reference_images: Path | None = option(None, "a reference set with the same file names (e.g. normal-light twins)",
+                                           kind=Path)
+    reference_model: Path | None = option(None, "a COLMAP model to measure camera pose errors against", kind=Path)
     repeats: int = option(1, "mapping runs per variant with seeds seed..seed+N-1 (default 1; with --auto 3, so that "
                           "the verdict has its spread)", valid=Range(1, 1000))
     colours: str = option("original", "point colours of enhanced variants: from the original images or the enhanced "
@@ -62,7 +68,9 @@ class ExperimentOptions:
     names: list[str] | None = None  # reconstruct only these images of the folder (relative names)
     pairs: Path | None = None  # match exactly the image pairs of this file (COLMAP's match-list format)
     quality: bool = True  # the image quality metrics of every variant
-    scheduler: str | None = None  # a Dask scheduler address: stages as tasks on its cluster (same results)
+    scheduler: str | None = option(None, "run every variant's stages as tasks on a Dask distributed cluster "
+                                   "(tcp://host:8786; the workers must see the same file system paths); the results "
+                                   "are those of a local run", parse=scheduler_address, metavar="ADDRESS")
     georeference: bool = True  # to the control points, or else to the images' EXIF GPS where they have it
     #: tune's sample: its patches of overlapping images, registration is counted per patch (what the log says)
     patches: list[list[str]] | None = None
@@ -126,6 +134,20 @@ class ExperimentOptions:
         d["sfm"] = self.sfm.todict()
         d["dense"] = self.dense.todict() if self.dense else None
         return d
+
+
+def control_thresholds(sweep: str | None = None, threshold: float | None = None, off: bool = False) -> list[float]:
+    """The SIFT thresholds of the control: none (``off``), one fixed
+    ``threshold``, or the comma-separated ``sweep`` (default
+    :data:`DEFAULT_SWEEP`)."""
+    if off:
+        return []
+    if threshold is not None:
+        return [threshold]
+    try:
+        return [float(x) for x in sweep.split(",") if x.strip()] if sweep else list(DEFAULT_SWEEP)
+    except ValueError:
+        raise ValueError(f"expected comma-separated numbers, got {sweep!r}") from None
 
 
 @dataclass

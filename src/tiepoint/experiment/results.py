@@ -371,12 +371,16 @@ def tables_markdown(doc: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-#: ``tiepoint tune``'s gate: a candidate must register this share of the images that the best one
-#: registers in the sample (:func:`tiepoint.experiment.tune.rank`)
+#: ``tiepoint tune``'s gate: a candidate's verified matches must join this share of the sample images
+#: that the best one's join (:func:`tiepoint.experiment.tune.rank`)
 TUNE_GATE = 0.5
 #: how ``tune`` ranks, in words, for every table and page that shows a ranking
-TUNE_RANKED_BY = (f"those that register at least {100 * TUNE_GATE:.0f} % of the images the best one registers in "
-                  "the sample, by the keypoints they detect per sample image, then the rest")
+TUNE_RANKED_BY = (f"those whose verified matches join at least {100 * TUNE_GATE:.0f} % of the sample images the best "
+                  "one's join (per patch), by the tracks of three images or more their verified matches chain per "
+                  "sample image, then the rest")
+#: how tunes before TUNE_VERSION 7 ranked (a workspace made then still reads)
+TUNE_RANKED_BY_6 = (f"those that register at least {100 * TUNE_GATE:.0f} % of the images the best one registers in "
+                    "the sample, by the keypoints they detect per sample image, then the rest")
 
 
 class TuneColumn(NamedTuple):
@@ -389,17 +393,15 @@ class TuneColumn(NamedTuple):
 
     def text(self, row: dict[str, Any]) -> str:
         v = row.get(self.key)
-        if row.get("mapped") is False and self.key in TUNE_MAPPED:
-            return "not mapped" if self.key == "registered" else "–"
+        if v is None:  # a ranking of an earlier version, without the measure
+            return "–"
         return f"{v:.5g}" if self.digits is None and finite(v) else number(v, self.digits or 0)
 
 
-#: the columns only a mapping of the sample fills (a candidate the ranking did not need mapped has none)
-TUNE_MAPPED = ("registered", "observations", "points3D", "score")
 #: the columns of a tune ranking after its rank and candidate, for the command line, tables.md and the report
-TUNE_COLUMNS = (TuneColumn("SIFT threshold", "peak_threshold", None), TuneColumn("Sample: registered", "registered"),
-                TuneColumn("Sample: keypoints", "keypoints"), TuneColumn("Sample: tie points", "observations"),
-                TuneColumn("Sample: 3D points", "points3D"), TuneColumn("Score", "score", 3))
+TUNE_COLUMNS = (TuneColumn("SIFT threshold", "peak_threshold", None), TuneColumn("Sample: joined", "connected"),
+                TuneColumn("Sample: keypoints", "keypoints"), TuneColumn("Sample: tracks (3+ images)", "tracks3", 1),
+                TuneColumn("Score", "score", 3))
 
 
 def tune_sample(tuned: dict[str, Any]) -> str:
@@ -408,15 +410,16 @@ def tune_sample(tuned: dict[str, Any]) -> str:
     n = len(s["patches"])
     how = ("the whole set" if s["how"] == "all" else
            f"{s['how']}: {n} {'patch' if n == 1 else 'patches'} of overlapping images")
-    px = f", features at up to {s['image_size']} px" if s.get("image_size") else ""
-    rows = [r for r in tuned["ranking"] if isinstance(r, dict)]
-    skipped = sum(r.get("mapped") is False for r in rows)
-    top = (tuned.get("options") or {}).get("top", 2)  # checked by the report's schema
-    mapped = (f" The sample was mapped for {len(rows) - skipped} of the {len(rows)} candidates: with those, the "
-              f"others (not mapped) could not change the choice, the next {top} or the best lowered threshold, "
-              "and are ranked by their keypoints as if they passed." if skipped else "")
+    px = f", read at up to {s['image_size']} px" if s.get("image_size") else ""
+    win = s.get("window")
+    px += (f", features in a centred window of {100 * win:.0f} % of their width and height"
+           if isinstance(win, (int, float)) and win < 1 else "")
+    ranked_by = tuned.get("ranked_by")
+    if not isinstance(ranked_by, str):
+        v = tuned.get("version")
+        ranked_by = TUNE_RANKED_BY if isinstance(v, int) and v >= 7 else TUNE_RANKED_BY_6
     return (f"Sample: {len(s['images'])} of {s['of']} images ({how}, {s['pairs']} pairs{px}), "
-            f"{tuned['seconds']:.0f} s. Ranked: {TUNE_RANKED_BY}.{mapped}")
+            f"{tuned['seconds']:.0f} s. Ranked: {ranked_by}.")
 
 
 def tune_warnings(tuned: dict[str, Any]) -> list[str]:

@@ -12,24 +12,26 @@ sample, instead of reconstructing every candidate in full.
    each seed (evenly spaced in name order) with its most similar images;
    the last patch cut short so that the sample holds its size
    (:func:`_trim`).  The pairs to match are the pairs inside each patch.
-3. **Score.** Every candidate is reconstructed on the sample with the full
-   run's own options (extraction, matching of the sample pairs, mapping),
-   except that its features are taken at half the size the full run reads
-   the images at (:func:`sample_image_size`), through
-   the experiment's stages, in parallel, resumable.  A candidate
-   that registers less than half the images the best one registers in
-   the sample loses (:func:`rank`); the rest are ranked by the features
-   they detect in the sample images (keypoints per image), which predicted
-   the full run's 3D points better, and far more steadily from seed to
-   seed, than anything the sample's small models give (docs/tune.md).
-   Only that gate needs the matching and mapping, so they are run only
-   for the candidates that could change the places that matter
-   (:func:`to_map`, :class:`SampleRuns`): on 70 stored tunes of the
-   validation, 4 or 5 of 11 to 13, with the same places as mapping all.
+3. **Score.** Every candidate is run on the sample with the full run's own
+   options, through the experiment's stages, in parallel, resumable: its
+   enhancement of the whole images, its SIFT features and the matching of
+   the sample pairs with geometric verification.  The images are read at
+   the size the full run reads them, so the sample sees their noise as the
+   full run will; the features are taken in a centred window of half
+   their width and height, with the feature cap scaled by its area
+   (:func:`~tiepoint.sfm.reconstruct.extract_window`), which costs a
+   quarter.  A candidate whose verified matches join less than half the
+   images the best one's join (per patch) loses; the rest are ranked by
+   the tracks of three images or more their verified matches chain per
+   sample image (:func:`rank`).  Nothing is mapped: a sample's small
+   models vary from seed to seed, its verified matches do not.
 4. **Refine.** The best two enhancements are tried again with the best
-   lowered threshold of the sweep and with their parameter neighbours
+   lowered threshold of the sweep, with DSP-SIFT and with both, the
+   sweep's best with DSP-SIFT, the two enhancements' parameter neighbours
    (CLAHE's clip, the proposed method without its bilateral filter, AMCE's
-   other order), and everything is ranked together.
+   other order), and for images read at 1,000 px or more the leader with
+   the first octave 0 and at half size (:func:`second_round`); everything
+   is ranked together.
 
 What the score predicts is the sparse result of the full run with the same
 options: registered images and 3D points.  It does not predict dense
@@ -41,7 +43,7 @@ from __future__ import annotations
 
 import math
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -65,7 +67,7 @@ from . import stages as S
 from .compare import Experiment, check_cameras
 from .context import StageContext, log as default_log, refuse_overlap
 from .options import PROCESS_DIED, ExperimentError, ExperimentOptions, VariantSpec, WorkFailed, reserved
-from .results import TUNE_GATE
+from .results import TUNE_GATE, TUNE_RANKED_BY
 from .workspace import Workspace
 
 SWEEP = (0.004, 0.002, 0.001)
@@ -73,9 +75,7 @@ SWEEP = (0.004, 0.002, 0.001)
 AUTO_REPEATS = 3
 #: the least free room a tune or a compare starts with (their databases and models alone take tens of MB)
 MIN_FREE = 256 << 20
-TUNE_VERSION = 6  # bump when the sample or the score would change
-#: the smallest size (longest side, px) the sample's features are taken at by default
-SAMPLE_IMAGE_FLOOR = 256
+TUNE_VERSION = 7  # bump when the sample or the score would change
 #: the smallest --sample-image-size accepted: below it SIFT finds next to nothing
 SAMPLE_IMAGE_MIN = 64
 #: keypoints per sample image, as a share of --max-features, from which the score is near the
@@ -170,19 +170,46 @@ def _unique(cands: list[Candidate]) -> list[Candidate]:
     return out
 
 
-def second_round(ranked: list[dict[str, Any]], have: list[Candidate], base: float) -> list[Candidate]:
-    """The best two enhancements with the best lowered threshold of the
-    sweep (where a lowered threshold beat the original), and their
-    parameter neighbours."""
-    enhanced = [r for r in ranked if r["pipeline"] and r["peak_threshold"] == base][:2]
-    sweep = [r for r in ranked if not r["pipeline"]]
+#: DSP-SIFT (COLMAP's domain_size_pooling) as a candidate's detector option
+DSP = (("dsp", True),)
+#: from this size (longest side, px, as the full run reads the images) the refine round also tries the leader
+#: with the first octave 0 and at half size: the detector study (docs/tune.md) found both lost 15 to 45 % of the
+#: points on night sets read at 500 to 640 px, and won on one read at 1,536 px (issue 26)
+LARGE = 1000
+
+
+def second_round(ranked: list[dict[str, Any]], have: list[Candidate], base: float,
+                 size: int = 0) -> list[Candidate]:
+    """The refine round: the best two enhancements with the best lowered
+    threshold of the sweep (where a lowered threshold beat the original),
+    with DSP-SIFT, and with both; the sweep's best (the original's
+    threshold included) with DSP-SIFT, so that the control stays the best
+    the originals can do; the two enhancements' parameter neighbours; and
+    where the images are read at :data:`LARGE` px or more, the leader with
+    the first octave 0 and at half the ``size``."""
+    plain = [r for r in ranked if not r.get("detector")]
+    enhanced = [r for r in plain if r["pipeline"] and r["peak_threshold"] == base][:2]
+    sweep = [r for r in plain if not r["pipeline"]]
     best_t = sweep[0]["peak_threshold"] if sweep and sweep[0]["peak_threshold"] < base else None
     out = []
     for r in enhanced:
         if best_t is not None:
             out.append(Candidate(f"{r['name']}+sift-{best_t:g}", r["pipeline"], best_t))
+        out.append(Candidate(f"{r['name']}+dsp", r["pipeline"], base, DSP))
+        if best_t is not None:
+            out.append(Candidate(f"{r['name']}+sift-{best_t:g}+dsp", r["pipeline"], best_t, DSP))
+    if sweep:
+        out.append(Candidate(f"{sweep[0]['name']}+dsp", "", sweep[0]["peak_threshold"], DSP))
+    for r in enhanced:
         for name, text in NEIGHBOURS.get(r["name"], []):
             out.append(Candidate(name, str(resolve(text)), base))
+    if size >= LARGE and ranked:
+        lead = ranked[0]
+        det = dict(lead.get("detector") or {})
+        out.append(Candidate(f"{lead['name']}+octave0", lead["pipeline"], lead["peak_threshold"],
+                             tuple(sorted({**det, "first_octave": 0}.items()))))
+        out.append(Candidate(f"{lead['name']}+half", lead["pipeline"], lead["peak_threshold"],
+                             tuple(sorted({**det, "max_image_size": size // 2}.items()))))
     known = {c.key for c in have}
     names = {c.name for c in have}
     return [c for c in _unique(out) if c.key not in known and c.name not in names]
@@ -211,18 +238,13 @@ def sample_size(n: int) -> int:
 
 
 def sample_image_size(max_image_size: int, side: int | None = None) -> int:
-    """The longest side (px) the sample's features are taken at by default:
-    half the size the full run reads the images at (``max_image_size``, or
-    the images' own longest ``side`` where that is smaller: COLMAP only ever
-    shrinks), but not below :data:`SAMPLE_IMAGE_FLOOR` nor above the full
-    run's own size.  Measured on nine sets (docs/tune.md, "Goals"): copr
-    (4272 px images, 800 px runs) at 400 px, lom (500 px) at 256 px and the
-    demo survey (640 px) at 320 px, where it cut the cost of ``tune`` to
-    0.3 to 0.7 of a sample at the full run's size, with the same
-    registration and about the same share of the best full variant's
-    points."""
-    full = min(max_image_size, side) if side else max_image_size
-    return min(full, max(SAMPLE_IMAGE_FLOOR, full // 2))
+    """The longest side (px) the sample's images are read at by default:
+    as the full run reads them (``max_image_size``, or the images' own
+    longest ``side`` where that is smaller: COLMAP only ever shrinks), so
+    that the sample sees their noise as the full run will (halving a noisy
+    image averages away much of its noise).  The cost is cut by a window
+    instead (:attr:`TuneOptions.window`)."""
+    return min(max_image_size, side) if side else max_image_size
 
 
 def _patch_pairs(patches: list[list[str]]) -> list[tuple[str, str]]:
@@ -297,25 +319,22 @@ def choose_sample(names: list[str], size: int, patch: int, positions: dict[str, 
 # ------------------------------------------------------------------- score
 
 
-def measure(ws: Workspace, name: str, seed: int, sample: Sample, mapped: bool = True) -> dict[str, Any]:
-    """A candidate's measures on the sample: keypoints per sample image
-    (:func:`sample_keypoints`), and where its sample was ``mapped``,
-    distinct images registered in any model, 3D points and tie points of
-    all models, the share of sample pairs with a verified geometry and the
-    inliers per verified pair (None where it was not)."""
+def measure(ws: Workspace, name: str, sample: Sample) -> dict[str, Any]:
+    """A candidate's measures on the sample, from its features and verified
+    matches alone (no mapping: the same for every seed): per sample image
+    the keypoints (:func:`sample_keypoints`), the *tracks* its verified
+    matches chain across three images or more (``tracks3``, the score), in
+    two or more (``tracks``), the inlier matches and the features matched;
+    the verified pairs; and ``connected``, the images its verified pairs
+    join into one piece in each patch (:func:`~tiepoint.sfm.reconstruct.match_stats`),
+    at most what a mapping of the patch could register."""
     v = ws.variant(name)
     f = R.feature_stats(v.database)
-    out: dict[str, Any] = {"keypoints": sample_keypoints(f.keypoints_per_image, sample.images), "mapped": mapped}
-    if not mapped:
-        return {**dict.fromkeys(UNMAPPED), **out}
-    models = R.load_models(v.sparse(seed))
-    registered = {m.image(i).name for m in models for i in m.reg_image_ids()}
-    points = sum(m.num_points3D() for m in models)
-    obs = sum(m.compute_num_observations() for m in models)
-    return {"registered": len(registered), "points3D": int(points), "observations": int(obs),
-            "models": len(models), "verified_pairs": f.verified_pairs,
-            "verified_share": f.verified_pairs / max(len(sample.pairs), 1),
-            "inliers_per_pair": f.matches / max(f.verified_pairs, 1), **out}
+    m = R.match_stats(v.database, sample.images, sample.patches)
+    n = max(len(sample.images), 1)
+    return {"keypoints": sample_keypoints(f.keypoints_per_image, sample.images), "tracks3": m["tracks3"] / n,
+            "tracks": m["tracks"] / n, "inliers": m["inliers"] / n, "matched": m["matched"] / n,
+            "verified_pairs": m["verified_pairs"], "connected": m["connected"]}
 
 
 def sample_measures(ws: Workspace, name: str, seed: int, sample: Sample) -> dict[str, Any]:
@@ -342,11 +361,6 @@ def sample_measures(ws: Workspace, name: str, seed: int, sample: Sample) -> dict
             "observations_all": sum(mm.compute_num_observations() for mm in models)}
 
 
-#: the measures only a mapping of the sample gives (None in the row of a candidate not mapped)
-UNMAPPED = ("registered", "points3D", "observations", "models", "verified_pairs", "verified_share",
-            "inliers_per_pair")
-
-
 def sample_keypoints(per_image: dict[str, int], images: list[str]) -> float:
     """The score's measure: keypoints per sample image, over every image of
     the sample, so that an image a candidate lost (not enhanced, not
@@ -355,140 +369,37 @@ def sample_keypoints(per_image: dict[str, int], images: list[str]) -> float:
     return sum(per_image.get(n, 0) for n in images) / max(len(images), 1)
 
 
-GATE = TUNE_GATE  # a candidate must register this share of the images the best one registers in the sample
+GATE = TUNE_GATE  # a candidate's verified matches must join this share of the images the best one's join
 
 
-def rank(rows: list[dict[str, Any]], images: int | None = None) -> list[dict[str, Any]]:
-    """Rows best first: the candidates that register at least :data:`GATE`
-    of the most images any candidate registers in the sample, by
-    ``keypoints`` (the mean features detected per sample image), then the
-    rest the same way; equal keypoints go by ``observations`` (tie points
-    of the sample models), then the candidates' order.  Each row gets
-    ``passes`` (the gate) and its ``score``, ``(passes + strength) / 2``
-    with ``strength`` its keypoints over the most any candidate detects,
-    which orders the same way in one number in [0, 1].  A row whose sample
-    was not mapped (``registered`` None: :func:`to_map` found it could not
-    change the places that matter) has neither, and is ranked as if it
-    passed: by its keypoints, among those that do.  So has, given the
-    sample's ``images``, a mapped row whose pass would hang on what the
-    rows not mapped register (:func:`gate_status`).
+def rank(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Rows best first: the candidates whose verified matches join at least
+    :data:`GATE` of the sample images the best one's join (``connected``,
+    per patch) and at least 3, by ``tracks3`` (the tracks of three images
+    or more their verified matches chain, per sample image), then the rest
+    the same way; equal tracks go by keypoints, then the candidates'
+    order.  Each row gets ``passes`` (the gate) and its ``score``,
+    ``(passes + strength) / 2`` with ``strength`` its tracks over the most
+    any candidate has, which orders the same way in one number in [0, 1].
 
-    Why keypoints, behind a gate of half (docs/tune.md, "Why this score"):
-    a sample's models are noisy (the same 14 images gave one candidate
-    4,641 tie points with one mapping seed and 3,663 with another, and a
-    candidate that registered 10 of 14 sample images with one seed
-    registered 14 with another and every image in full), while the
-    features a preparation finds are a property of the images, the same
-    for every seed where the sample is, and they carry over to the full
-    block.  Every candidate run of the validation that registered half
-    the sample images the best one did registered at least 97 % of what
-    the best full variant registered.  With keypoints times tie points
-    behind 80 % (TUNE_VERSION 2 to 4) the seeds agreed on 3 of 9 sets;
-    with this rule on all 9 and on two held out, the pick within 95 % of
-    the best full variant's points on 8 of the 9 and on one of the two
-    (where features near the extraction's limit, :func:`near_limit`,
-    separate the candidates little)."""
-    best = max((r["registered"] for r in rows if r.get("registered") is not None), default=0)
-    strength = [float(r["keypoints"]) for r in rows]
+    Why tracks behind a view-graph gate (docs/tune.md, "Why this score"):
+    on noisy images every detector finds keypoints on the noise, and they
+    match nothing, so a count of keypoints rewards the candidate that
+    amplifies noise most; a track seen in three images has survived
+    geometric verification twice and is what a mapper triangulates.  They
+    come from the features and verified matches alone, the same for every
+    mapping seed, while a sample's small models are seed-noisy (on a night
+    scene a candidate registered 4 of 12 sample images and every image of
+    the 25 in full)."""
+    best = max((int(r["connected"]) for r in rows), default=0)
+    strength = [float(r["tracks3"]) for r in rows]
     top = max(strength, default=0)
     for r, x in zip(rows, strength):
-        if r.get("registered") is None:
-            r["passes"] = r["score"] = None
-            continue
-        r["passes"] = bool(r["registered"] >= GATE * best)
+        r["passes"] = bool(r["connected"] >= GATE * best and r["connected"] >= 3)
         r["score"] = (int(r["passes"]) + (x / top if top else 0.0)) / 2
-    if images is not None:
-        for r, status in zip(rows, gate_status(rows, images)):
-            if status is None and r.get("registered") is not None:
-                r["passes"] = r["score"] = None
-    order = sorted(range(len(rows)), key=lambda i: (rows[i]["passes"] is False, -strength[i],
-                                                    -(rows[i].get("observations") or 0), i))
+    order = sorted(range(len(rows)), key=lambda i: (not rows[i]["passes"], -strength[i],
+                                                    -float(rows[i]["keypoints"]), i))
     return [rows[i] for i in order]
-
-
-# --------------------------------------------------- what must be mapped
-
-#: a need of the ranking: its first ``k`` places among the rows ``accepts`` admits
-Need = tuple[Callable[[dict[str, Any]], bool], int]
-
-
-def gate_status(rows: list[dict[str, Any]], images: int) -> list[bool | None]:
-    """Whether each row passes :func:`rank`'s gate whatever the rows not
-    yet mapped (``registered`` None) will register: True where it registers
-    at least :data:`GATE` of the sample's ``images`` (no row can register
-    more) and at least 3 (:func:`answered`), False where it registers less
-    than :data:`GATE` of the most a mapped row registers, None where that
-    is not known yet, and for every row not mapped.  With every row mapped
-    each is True or False, as :func:`rank` decides."""
-    done = [r["registered"] for r in rows if r.get("registered") is not None]
-    known = max(done, default=0)
-    complete = len(done) == len(rows)
-    upper = known if complete else images
-    out: list[bool | None] = []
-    for r in rows:
-        reg = r.get("registered")
-        if reg is None:
-            out.append(None)
-        elif reg >= GATE * upper and (complete or reg >= 3):
-            out.append(True)
-        elif reg < GATE * known:
-            out.append(False)
-        else:
-            out.append(None)
-    return out
-
-
-def to_map(rows: list[dict[str, Any]], images: int, needs: list[Need]) -> list[int]:
-    """The rows (their indices, by keypoints) whose sample must be mapped
-    before the places ``needs`` name are those :func:`rank` would give with
-    every row mapped; empty once they are.
-
-    :func:`rank` orders the rows that pass its gate by keypoints, which
-    every row has from its features alone; only the gate needs a mapping.
-    So each need walks its rows by keypoints: a row that surely passes
-    (:func:`gate_status`) takes the next place, one that surely fails is
-    passed over, and at the first whose fate is open the walk stops: that
-    row is to be mapped, or where it was mapped and its fate hangs on what
-    the others register, the next unmapped row by keypoints.  Rows with
-    equal keypoints are decided together (:func:`rank` breaks their tie by
-    tie points).  So a row is mapped only when a place waits on its fate,
-    or on what the rows not yet mapped register."""
-    status = gate_status(rows, images)
-    order = sorted(range(len(rows)), key=lambda i: (-float(rows[i]["keypoints"]), i))
-    unmapped = [i for i in order if rows[i].get("registered") is None]
-    want: list[int] = []
-    for accepts, k in needs:
-        walk = [i for i in order if accepts(rows[i])]
-        found = 0
-        for i in walk:
-            if found >= k:
-                break
-            tied = [j for j in walk if float(rows[j]["keypoints"]) == float(rows[i]["keypoints"])]
-            open_ = [j for j in tied if status[j] is None]
-            if open_:
-                nxt = open_[0] if rows[open_[0]].get("registered") is None else unmapped[0]
-                if nxt not in want:
-                    want.append(nxt)
-                break
-            found += int(bool(status[i]))
-    return sorted(want, key=order.index)
-
-
-def needs(top: int) -> list[Need]:
-    """The places of the final ranking that matter: the first (the
-    choice), the first ``top`` besides the original and the best lowered
-    threshold (what ``compare --auto`` runs in full, :func:`full_candidates`)."""
-    return [(lambda r: True, 1), (lambda r: r["name"] != "original", top),
-            (lambda r: not r["pipeline"] and r["name"] != "original", 1)]
-
-
-def refine_needs(base: float) -> list[Need]:
-    """The places of the first round that the refine round is built on
-    (:func:`second_round`): the best two enhancements at the ``base``
-    threshold and the best of the sweep (the original's threshold
-    included), and the first place (:func:`answered`)."""
-    return [(lambda r: True, 1), (lambda r: bool(r["pipeline"]) and r["peak_threshold"] == base, 2),
-            (lambda r: not r["pipeline"], 1)]
 
 
 def near_limit(ranked: list[dict[str, Any]], max_features: int) -> str | None:
@@ -509,14 +420,15 @@ def near_limit(ranked: list[dict[str, Any]], max_features: int) -> str | None:
 
 
 def answered(ranked: list[dict[str, Any]], sample: Sample) -> None:
-    """Refuse a ranking that says nothing: where no candidate reconstructed
-    even three images of the sample, every score is zero and the order is
-    only the candidates' order, so there is no choice to report."""
-    best = max((r["registered"] for r in ranked if r.get("registered") is not None), default=0)
+    """Refuse a ranking that says nothing: where no candidate's verified
+    matches join even three images of the sample, every score is zero and
+    the order is only the candidates' order, so there is no choice to
+    report."""
+    best = max((int(r["connected"]) for r in ranked), default=0)
     if best < 3:
-        raise NoAnswer(f"no candidate reconstructed the sample (at best {best} of its {len(sample.images)} images "
-                        f"registered), so the ranking would mean nothing; check that the images overlap, or try "
-                        f"a larger --sample or --sample-image-size (the sample runs are kept and resume)")
+        raise NoAnswer(f"no candidate's verified matches joined the sample (at best {best} of its "
+                       f"{len(sample.images)} images), so the ranking would mean nothing; check that the images "
+                       "overlap, or try a larger --sample or --sample-window (the sample runs are kept and resume)")
 
 
 # -------------------------------------------------------------------- tune
@@ -531,16 +443,20 @@ class TuneOptions:
     #: images in the sample (0: a quarter of the set, 12 to 24)
     sample: int = option(0, "images in the sample, 0: a quarter of the set, 12 to 24", valid=Range(0, 10_000))
     patch: int = option(8, "images per patch of overlapping images in the sample", valid=Range(3, 1000))
-    #: longest side (px) of the sample's features; 0: sample_image_size(...)
-    image_size: int = option(0, "longest side of the sample's features, 0: half the size the full run reads the "
-                             "images at (the smaller of --max-image-size and their own), at least 256 or that size",
-                             flag="--sample-image-size", metavar="PX", valid=Range(0))
-    refine: bool = option(True, "skip the second round (the best enhancements with a lowered threshold and their "
-                          "parameter neighbours)", off="--no-refine")  # the second round
-    #: places of the ranking besides the original settled exactly (compare --auto: its --top)
-    top: int = option(2, "candidates besides the original whose places are settled exactly (compare --auto: "
-                      "reconstructed in full): the sample is mapped only for the candidates that could change them, "
-                      "the choice or the best lowered threshold", valid=Range(1, 1000))
+    #: longest side (px) the sample's images are read at; 0: the full run's (:func:`sample_image_size`)
+    image_size: int = option(0, "longest side the sample's images are read at, 0: as the full run reads them (the "
+                             "smaller of --max-image-size and their own)", flag="--sample-image-size", metavar="PX",
+                             valid=Range(0))
+    #: the share of each sample image's width and height its features are taken in (centred)
+    window: float = option(0.5, "share of each sample image's width and height its features are taken in, centred, "
+                           "with the feature cap scaled by its area: the images at the full run's scale and noise "
+                           "at a quarter of the cost (1: the whole image)", flag="--sample-window", kind=float,
+                           valid=Range(0.1, 1.0))
+    refine: bool = option(True, "skip the second round (the best enhancements with a lowered threshold, with "
+                          "DSP-SIFT and with their parameter neighbours)", off="--no-refine")  # the second round
+    #: candidates besides the original that compare --auto runs in full (its --top)
+    top: int = option(2, "candidates besides the original that compare --auto reconstructs in full",
+                      valid=Range(1, 1000))
     jobs: int = 0
     jpeg_quality: int = 95
     sfm: R.SfmOptions = field(default_factory=R.SfmOptions)
@@ -559,6 +475,8 @@ def check_options(opts: TuneOptions) -> None:
         raise TuneError("the sample needs at least 3 images and patches of at least 3")
     if opts.top < 1:
         raise TuneError(f"the places to settle (--top) must be at least 1, not {opts.top}")
+    if not 0.1 <= opts.window <= 1:
+        raise TuneError(f"the sample window must be from 0.1 to 1 of the image, not {opts.window}")
     if opts.image_size and not SAMPLE_IMAGE_MIN <= opts.image_size <= opts.sfm.max_image_size:
         raise TuneError(f"the sample image size must be 0 (automatic) or from {SAMPLE_IMAGE_MIN} px to the "
                         f"full run's --max-image-size ({opts.sfm.max_image_size}), not {opts.image_size}")
@@ -611,7 +529,8 @@ def draw_sample(probe: StageContext, ws: Workspace, opts: TuneOptions, log: Call
     return Drawn(sample, px, pairs_file, neighbours is not None, side)
 
 
-def _rounds(runs: "SampleRuns", opts: TuneOptions, sample: Sample) -> tuple[list[dict[str, Any]], list[list[str]]]:
+def _rounds(runs: "SampleRuns", opts: TuneOptions, sample: Sample,
+            size: int) -> tuple[list[dict[str, Any]], list[list[str]]]:
     """The first round, then the refine round built on its order; the
     ranking of every candidate and the names of each round's."""
     base = opts.sfm.peak_threshold
@@ -619,19 +538,13 @@ def _rounds(runs: "SampleRuns", opts: TuneOptions, sample: Sample) -> tuple[list
     for c in cands:  # a folder of the sample's workspace that is a link is refused now, before any work
         runs.runs.variant(c.name).images
     rounds = [[c.name for c in cands]]
-    runs.add(cands)
-    # the refine round as it will be if the first round's best pass the gate: its features are extracted
-    # on any process the mappings leave free
-    ahead = second_round(rank(runs.rows()), cands, base) if opts.refine else []
-    ranked = runs.settle(refine_needs(base) if opts.refine else needs(opts.top), ahead)
-    answered(ranked, sample)  # before a refine round built on an order that means nothing (more
-    # candidates can only raise the best registration, so once is enough)
+    ranked = runs.add(cands)
+    answered(ranked, sample)  # before a refine round built on an order that means nothing
     if opts.refine:
-        extra = second_round(ranked, cands, base)
+        extra = second_round(ranked, cands, base, size)
         if extra:
             rounds.append([c.name for c in extra])
-            runs.add(extra)
-        ranked = runs.settle(needs(opts.top))
+            ranked = runs.add(extra)
     return ranked, rounds
 
 
@@ -666,26 +579,25 @@ def _tune(images: Path, ws: Workspace, opts: TuneOptions, log: Callable[[str], N
         # tune.json is the answer of the last tune that finished: not of this one until it does
         ws.tune_json.unlink(missing_ok=True)
         drawn = draw_sample(probe, ws, opts, log)
-        runs.use(replace(opts, sfm=replace(opts.sfm, max_image_size=drawn.px)), drawn.sample, drawn.pairs_file)
-        ranked, rounds = _rounds(runs, opts, drawn.sample)
-        unmapped = [r["name"] for r in ranked if not r["mapped"]]
-        log(f"tune: {len(ranked) - len(unmapped)} of {len(ranked)} candidates mapped on the sample"
-            + (f"; not {', '.join(unmapped)}: they could not change the choice, the next {opts.top} or the "
-               "control" if unmapped else ""))
-        warning = near_limit(ranked, opts.sfm.max_features)
+        runs.use(replace(opts, sfm=replace(opts.sfm, max_image_size=drawn.px, window=opts.window)), drawn.sample,
+                 drawn.pairs_file)
+        ranked, rounds = _rounds(runs, opts, drawn.sample, drawn.px)
+        warning = near_limit(ranked, round(opts.sfm.max_features * opts.window ** 2))
         if warning:
             log(f"tune: warning: {warning}")
         doc = {
             "tiepoint": __version__, "images": str(images), "version": TUNE_VERSION,
             "choice": {k: ranked[0][k] for k in ("name", "pipeline", "peak_threshold", "detector")},
             "ranking": ranked,
-            "sample": {**drawn.sample.todict(), "of": len(probe.names), "image_size": drawn.px},
+            "sample": {**drawn.sample.todict(), "of": len(probe.names), "image_size": drawn.px,
+                       "window": opts.window},
             "rounds": rounds, "seed": opts.sfm.seed, "options": opts.todict(),
             "stage_seconds": {**{k: float(ws.stages().get(k, {}).get("seconds", 0.0)) for k in ("look", "neighbours")
                                  if drawn.by_appearance}, **runs.seconds},
             "warnings": [warning] if warning else [],
             "predicts": "registered images and sparse 3D points of a full run with the same options; "
                         "not dense points or georeferencing accuracy",
+            "ranked_by": TUNE_RANKED_BY,
             "seconds": time.perf_counter() - t0,
         }
         _kept_time(doc, before, runs.ran)
@@ -725,18 +637,11 @@ def _kept_time(doc: dict[str, Any], before: dict[str, Any] | None, ran: float) -
 
 class SampleRuns:
     """The candidates' runs on the sample, through the experiment's own
-    stages (resumable, seeded, in parallel processes): the features of
-    every candidate (its enhancement, then extraction), and the matching
-    and mapping only of those :func:`to_map` asks for.
-
-    Mappings are taken as if one at a time, in the order :func:`to_map`
-    asks for them, so the ranking depends neither on how many processes
-    run nor on which finishes first: the first candidate asked for is
-    waited for, and the processes it leaves free map the next ones asked
-    for or extract the features of the refine round expected (``spare``
-    work, started only on a free process).  A mapping done ahead counts
-    once that order reaches it, never before; one it never reaches cost
-    time, not a different answer."""
+    stages (resumable, seeded, in parallel processes): each candidate's
+    enhancement, its features in the window (:func:`~tiepoint.sfm.reconstruct.extract_window`)
+    and the matching of the sample pairs, then its measures
+    (:func:`measure`).  No mapping: the measures are the same whichever
+    process finishes first, and for every mapping seed."""
 
     def __init__(self, images: Path, ws: Workspace, opts: TuneOptions, log: Callable[[str], None]):
         self.images, self.ws, self.opts, self.log = images, ws, opts, log
@@ -744,13 +649,8 @@ class SampleRuns:
         self.sample: Sample | None = None
         self.pairs_file: Path | None = None
         self.cands: list[Candidate] = []
-        self.features: dict[str, dict[str, Any]] = {}  # every candidate's row before any mapping
-        self.mapped: list[str] = []  # the candidates the ranking has taken a mapping of, in that order
-        self.measured: dict[str, dict[str, Any]] = {}  # their measures
-        self.done: dict[tuple[str, str], float] = {}  # (candidate, "features" or "mapping"): its stage seconds
-        self.flight: dict[tuple[str, str], Any] = {}  # the same, running
-        self.failed: dict[tuple[str, str], StageError] = {}  # the same, failed (spare work: kept until needed)
-        self.known: dict[str, Candidate] = {}  # every candidate work was started for
+        self.rows_: dict[str, dict[str, Any]] = {}  # every candidate's row
+        self.done: dict[str, float] = {}  # candidate: its stage seconds
         self.jobs = pool_size(opts.jobs, SAMPLE_TASKS, SAMPLE_MEMORY)
         self.ran = 0.0  # seconds the sample's stages took in this run (0: every one was up to date)
         self.pool: ProcessPoolExecutor | None = None
@@ -769,9 +669,8 @@ class SampleRuns:
 
     @property
     def seconds(self) -> dict[str, float]:
-        """Stage seconds of the features and of the mappings this tune ran
-        or took from disk (as recorded where resumed)."""
-        return {what: sum(v for (_, w), v in self.done.items() if w == what) for what in ("features", "mapping")}
+        """Stage seconds of the candidates' runs on the sample (as recorded where resumed)."""
+        return {"sample": sum(self.done.values())}
 
     def use(self, opts: TuneOptions, sample: Sample, pairs_file: Path) -> None:
         """The sample, its pairs and the options its runs take."""
@@ -781,107 +680,47 @@ class SampleRuns:
                                thresholds=[])
         self.ctx = StageContext.open(self.images, self.ws.tune, eo, self.log, inside=self.ws.root)
 
-    def _work(self, task: tuple[str, str]) -> tuple:
+    def _work(self, c: Candidate) -> tuple:
         assert self.ctx is not None
-        c = self.known[task[0]]
-        spec = VariantSpec(c.name, c.kind, self.images, c.pipeline, c.peak_threshold, dict(c.detector))
-        return self.ctx, spec, FEATURES if task[1] == "features" else MAPPING
+        return self.ctx, VariantSpec(c.name, c.kind, self.images, c.pipeline, c.peak_threshold, dict(c.detector)), \
+            SAMPLE_STAGES
 
-    def _ensure(self, needed: list[tuple[str, str]], spare: list[tuple[str, str]] = ()) -> None:
-        """Until every ``needed`` task is done: start the needed ones, then
-        ``spare`` ones, on the free processes (a mapping once its features
-        are done; without processes, the needed ones one by one here)."""
-        while True:
-            missing = [t for t in needed if t not in self.done]
-            if not missing:
-                return
-            for t in missing:
-                if t in self.failed:
-                    raise WorkFailed(str(self.failed[t]))
-            ready = [t for t in missing + (list(spare) if self.pool is not None else [])
-                     if t not in self.done and t not in self.flight and t not in self.failed
-                     and (t[1] == "features" or (t[0], "features") in self.done)]
-            if self.pool is None:
-                if not ready:
-                    raise RuntimeError(f"tune: {missing[0]} cannot start")  # a mapping asked before its features
-                self.done[ready[0]], ran = self._finish(lambda: _sample_stages(*self._work(ready[0])))
-                self.ran += ran
-                continue
-            try:
-                for t in ready[:self.jobs - len(self.flight)]:
-                    self.flight[t] = self.pool.submit(_sample_stages, *self._work(t))
-                if not self.flight:
-                    raise RuntimeError(f"tune: {missing[0]} cannot start")
-                finished, _ = wait(list(self.flight.values()), return_when=FIRST_COMPLETED)
-                for t, f in list(self.flight.items()):
-                    if f in finished:
-                        del self.flight[t]
-                        try:
-                            self.done[t], ran = f.result()
-                            self.ran += ran
-                        except StageError as e:  # raised when, and only if, the ranking needs the task
-                            self.failed[t] = e
-            except BrokenProcessPool:
-                raise WorkFailed(PROCESS_DIED.replace("the variants", "the sample")) from None
-
-    @staticmethod
-    def _finish(result: Callable[[], float]) -> float:
+    def add(self, cands: list[Candidate]) -> list[dict[str, Any]]:
+        """Run ``cands`` on the sample (each once); the ranking of every
+        candidate so far (:func:`rank`)."""
+        assert self.sample is not None
+        new = [c for c in cands if c.name not in self.rows_]
+        self.cands += new
+        self.log(f"tune: {len(new)} candidate(s) on the sample")
         try:
-            return result()
+            if self.pool is None:
+                for c in new:
+                    self.done[c.name], ran = _sample_stages(*self._work(c))
+                    self.ran += ran
+            else:
+                futures = {c.name: self.pool.submit(_sample_stages, *self._work(c)) for c in new}
+                for name, f in futures.items():  # in the candidates' order: the first failure is said
+                    self.done[name], ran = f.result()
+                    self.ran += ran
         except StageError as e:
             raise WorkFailed(str(e)) from None
-
-    def add(self, cands: list[Candidate]) -> None:
-        """The features of ``cands`` on the sample (each once)."""
-        assert self.sample is not None
-        new = [c for c in cands if c.name not in self.features]
+        except BrokenProcessPool:
+            raise WorkFailed(PROCESS_DIED.replace("the variants", "the sample")) from None
         for c in new:
-            if self.known.get(c.name, c) != c:  # ahead under this name, but another candidate: done again
-                self.done.pop((c.name, "features"), None)
-            self.known[c.name] = c
-        self.cands += new
-        self.log(f"tune: features of {len(new)} candidate(s) on the sample")
-        self._ensure([(c.name, "features") for c in new])
-        for c in new:
-            self.features[c.name] = {**c.todict(), **measure(self.runs, c.name, self.opts.sfm.seed, self.sample,
-                                                             mapped=False)}
+            self.rows_[c.name] = {**c.todict(), **measure(self.runs, c.name, self.sample)}
         # an enhancement that lost the images' metadata would be compared with another camera: refused
         check_cameras([{"name": c.name, "kind": c.kind,
                         "cameras": R.feature_stats(self.runs.variant(c.name).database).cameras}
                        for c in self.cands])
-
-    def rows(self) -> list[dict[str, Any]]:
-        """Every candidate's row, with the measures of the mappings taken."""
-        assert self.sample is not None
-        for n in self.mapped:
-            if n not in self.measured:
-                self.measured[n] = measure(self.runs, n, self.opts.sfm.seed, self.sample)
-        return [{**self.features[c.name], **self.measured.get(c.name, {})} for c in self.cands]
-
-    def settle(self, wanted: list[Need], ahead: list[Candidate] = ()) -> list[dict[str, Any]]:
-        """Map what the places ``wanted`` need (:func:`to_map`), with the
-        features of the candidates ``ahead`` as spare work; the ranking."""
-        assert self.sample is not None
-        images = len(self.sample.images)
-        self.known.update({c.name: c for c in ahead if c.name not in self.known})
-        while True:
-            rows = self.rows()
-            ask = [self.cands[i].name for i in to_map(rows, images, wanted)]
-            if not ask:
-                return rank(rows, images)
-            if (ask[0], "mapping") not in self.done:
-                self.log(f"tune: mapping the sample of {ask[0]}")
-                self._ensure([(ask[0], "mapping")], [(n, "mapping") for n in ask[1:]]
-                             + [(c.name, "features") for c in ahead])
-            self.mapped.append(ask[0])
+        return rank([dict(self.rows_[c.name]) for c in self.cands])
 
 
 def _ready() -> None:
     """Nothing: a process of the pool that runs it has started."""
 
 
-#: the stages of a candidate's features on the sample, and of its mapping (its extraction only read back)
-FEATURES, MAPPING = ("enhance", "extract"), ("extract", "match", "map")
+#: the stages of a candidate on the sample
+SAMPLE_STAGES = ("enhance", "extract", "match")
 #: the most sample tasks at once (a pool is not started larger), and the memory one may take
 SAMPLE_TASKS, SAMPLE_MEMORY = 16, 1 << 30
 
@@ -889,12 +728,10 @@ SAMPLE_TASKS, SAMPLE_MEMORY = 16, 1 << 30
 def _sample_stages(ctx: StageContext, spec: VariantSpec, stages: tuple[str, ...]) -> tuple[float, float]:
     """Stages of one candidate on the sample (:func:`~tiepoint.experiment.stages.plan`'s
     steps of ``stages``: an enhance stage only for an enhancement), each
-    after the one before; their stage seconds (the extraction's counted
-    only where it is not just the record that matching starts from), and
-    the seconds spent on them now (0 where all were up to date)."""
+    after the one before; their stage seconds, and the seconds spent on
+    them now (0 where all were up to date)."""
     runs = S.run_steps(ctx, spec, S.plan(ctx, spec, only=stages))
-    return (sum(r.seconds for k, r in runs.items() if not (k == "extract" and "match" in stages)),
-            sum(r.ran for r in runs.values()))
+    return sum(r.seconds for r in runs.values()), sum(r.ran for r in runs.values())
 
 
 def full_candidates(doc: dict[str, Any], top: int = 2) -> list[dict[str, Any]]:

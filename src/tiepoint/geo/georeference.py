@@ -28,7 +28,7 @@ from .gcp import GcpFile, Target
 
 
 class GeoError(ValueError):
-    pass
+    exit_status = 1  # the work failed (a fit), not the command line
 
 
 @dataclass

@@ -124,6 +124,46 @@ def georeference_folder(model: pycolmap.Reconstruction, control: "Control", out:
     return fitted, write_products(out, fitted.model, record, name, images, fitted.crs_wkt)
 
 
+def georeference_model(model: Path, gcp_list: Path | None, images: Path | None, out: Path, check: list[str] | None,
+                       check_auto: str, opts: "GeoOptions", seed: int = 0,
+                       warn: Any = None) -> tuple["Fitted", "Control", Path]:
+    """``tiepoint georeference``: the COLMAP model in ``model`` fitted to the
+    ground control of ``gcp_list`` (``check`` names, or ``check_auto``, as
+    check points), or without it to the EXIF GPS of its ``images``, and
+    written into ``out`` under its lock (:func:`georeference_folder`).  Its
+    inputs are checked first (ValueError: nothing is written);
+    :class:`~tiepoint.geo.georeference.GeoError` where it cannot be fitted.
+    ``warn`` is told what the control file or the GPS warns of."""
+    from ..io.files import writable_folder
+    from ..runtime import FolderLock
+    from ..sfm.reconstruct import read_model
+    from .service import Control
+
+    writable_folder(out, "--out")
+    model_in = Path(model).resolve()
+    if model_in == (out / "model").resolve() or (out / "model").resolve() in model_in.parents:
+        raise ValueError(f"--out {out}: its model/ is the input model {model}, which would be replaced; "
+                         "choose another output folder")
+    if images is not None and not images.is_dir():
+        raise ValueError(f"--images {images}: not a folder")
+    if gcp_list is None and images is None:
+        raise ValueError("without a GCP_LIST, --images is needed: the model is georeferenced to their EXIF GPS")
+    try:
+        rec = read_model(model)
+    except ValueError as e:
+        raise ValueError(f"{model}: not a COLMAP model ({e})") from None
+    names = sorted(rec.image(i).name for i in rec.reg_image_ids())
+    control = Control.load(gcp_list, check, check_auto, seed, images,
+                           [n for n in names if images is not None and (images / n).is_file()], gps=gcp_list is None)
+    for w in (control.gcp.warnings if control.gcp is not None else control.gps_warnings):
+        if warn is not None:
+            warn(w)
+    out.mkdir(parents=True, exist_ok=True)
+    with FolderLock(out):  # one run at a time per output folder
+        fitted, record = georeference_folder(rec, control, out, images, opts, seed)
+    return fitted, control, record
+
+
 def summary(fitted: "Fitted", control: "Control", out: Path) -> str:
     """What ``tiepoint georeference`` says of a fit: the GPS alignment, or
     the control and check points with their errors."""

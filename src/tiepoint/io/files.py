@@ -118,6 +118,21 @@ def room_problem(path: str | os.PathLike, need: int = FULL) -> str | None:
     return f"the disk is full ({free / 2**20:.0f} MB free in {Path(path).absolute()}); make room and run again"
 
 
+def writable_folder(path: str | os.PathLike, label: str) -> None:
+    """Refuse, before any work, a folder that cannot be made or written
+    into (a file, /proc, a read-only disk, no permission): ValueError
+    naming ``label`` (the option that gave it) and the reason."""
+    path = base = Path(path)
+    while not base.exists() and base.parent != base:
+        base = base.parent
+    if not base.is_dir():
+        raise ValueError(f"{label} {path}: {base} is not a folder")
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".tiepoint-probe-", dir=base))
+    except OSError as e:
+        raise ValueError(f"{label} {path}: cannot write in {base} ({e.strerror or e})") from None
+
+
 def _umask() -> int:
     mask = os.umask(0o022)
     os.umask(mask)

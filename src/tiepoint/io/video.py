@@ -11,6 +11,7 @@ one line of error, not the demuxer's complaints before it.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 from dataclasses import dataclass
@@ -25,7 +26,7 @@ from .files import write_atomic
 
 
 class VideoError(Exception):
-    pass
+    exit_status = 2  # the command line's: it cannot run as given
 
 
 def sharpness(frame_bgr: np.ndarray) -> float:
@@ -63,13 +64,53 @@ class FrameOptions:
                                valid=POSITIVE)
     quality: int = option(95, "JPEG quality, 1-100", valid=Range(1, 100))
     prefix: str = option("frame", "file name prefix")
+    overwrite: bool = option(False, "replace files in the output folder that Tiepoint did not write (without it "
+                             "such a file is never replaced: the run is refused, naming it)")
+
+
+#: the record of the frames written into a folder (their names and contents), so that only they are replaced
+FRAMES_RECORD = ".tiepoint-frames.json"
+
+
+def _written(out_dir: Path) -> dict[str, str | None]:
+    """The frames an earlier run recorded in ``out_dir``: name to SHA-256
+    (None: announced, its writing not confirmed)."""
+    import json
+
+    try:
+        doc = json.loads((out_dir / FRAMES_RECORD).read_text())
+        frames = doc.get("frames") if isinstance(doc, dict) else None
+        return {k: v for k, v in frames.items() if isinstance(k, str) and (v is None or isinstance(v, str))} \
+            if isinstance(frames, dict) else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def _refuse_foreign(out_dir: Path, names: list[str], record: dict[str, str | None]) -> None:
+    """A frame's name taken by a file Tiepoint did not write (not in the
+    record, or changed since): refused, naming it."""
+    from .files import sha256_file
+
+    foreign = []
+    for n in names:
+        p = out_dir / n
+        if p.is_symlink() or (p.exists() and (n not in record or (record[n] is not None and (
+                not p.is_file() or sha256_file(p) != record[n])))):
+            foreign.append(n)
+    if foreign:
+        more = f" and {len(foreign) - 1} more" if len(foreign) > 1 else ""
+        raise VideoError(f"{out_dir / foreign[0]}{more}: not written by tiepoint frames, refusing to replace it "
+                         "(choose another output folder, or --overwrite)")
 
 
 def extract_frames(video: str | Path, out_dir: str | Path, every: int | None = None, fps: float | None = None,
                    drop_blurred: bool = False, blur_ratio: float = 0.5, window: int = 7, quality: int = 95,
-                   prefix: str = "frame") -> dict:
+                   prefix: str = "frame", overwrite: bool = False) -> dict:
     """Write the chosen frames of ``video`` into ``out_dir``; returns counts
-    and the names written."""
+    and the names written.  A file of a frame's name that this command did
+    not write (:data:`FRAMES_RECORD`) is never replaced unless
+    ``overwrite``: the run is refused before it writes, naming it; one run
+    at a time per folder."""
     video, out_dir = Path(video), Path(out_dir)
     cap = _open(video)
     rate = cap.get(cv2.CAP_PROP_FPS) or 0.0
@@ -103,23 +144,36 @@ def extract_frames(video: str | Path, out_dir: str | Path, every: int | None = N
             neighbours = np.delete(s[lo:hi], k - lo)
             if neighbours.size and s[k] < blur_ratio * float(np.median(neighbours)):
                 keep.discard(idx)
-    # pass 2: write the kept frames
-    cap = _open(video)
-    names = []
-    i = 0
-    while True:
-        ok = cap.grab()
-        if not ok:
-            break
-        if i in keep:
-            ok, frame = cap.retrieve()
-            if ok and frame is not None:
-                ok, enc = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-                name = f"{prefix}_{i:0{digits}d}.jpg"
-                write_atomic(out_dir / name, enc.tobytes())
-                names.append(name)
-        i += 1
-    cap.release()
+    # pass 2: write the kept frames, each name announced in the record before it is written
+    from ..runtime import FolderLock
+    from .files import write_json
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with FolderLock(out_dir):
+        record = _written(out_dir)
+        planned = [f"{prefix}_{k:0{digits}d}.jpg" for k in sorted(keep)]
+        if not overwrite:
+            _refuse_foreign(out_dir, planned, record)
+        write_json(out_dir / FRAMES_RECORD, {"frames": {**record, **{n: None for n in planned}}})
+        cap = _open(video)
+        names = []
+        i = 0
+        while True:
+            ok = cap.grab()
+            if not ok:
+                break
+            if i in keep:
+                ok, frame = cap.retrieve()
+                if ok and frame is not None:
+                    ok, enc = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+                    name = f"{prefix}_{i:0{digits}d}.jpg"
+                    data = enc.tobytes()
+                    write_atomic(out_dir / name, data)
+                    record[name] = hashlib.sha256(data).hexdigest()
+                    names.append(name)
+            i += 1
+        cap.release()
+        write_json(out_dir / FRAMES_RECORD, {"frames": {**record, **{n: record.get(n) for n in planned}}})
     return {"video": str(video), "fps": rate, "read": i, "every": every, "chosen": len(chosen),
             "dropped_blurred": len(chosen) - len(keep), "written": len(names), "names": names,
             "seconds_between_frames": every / rate if rate > 0 else math.nan}

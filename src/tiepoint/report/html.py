@@ -18,7 +18,6 @@ import base64
 import hashlib
 import html
 import json
-import math
 import time
 from pathlib import Path
 from typing import Any, Iterable

@@ -174,14 +174,15 @@ _DOC = _obj(
      "gcp": _opt(_obj({"file": _str, "targets": _count, "control": _list(_str), "check": _list(_str),
                        "split": _str, "z_meaningful": _bool})),
      "tune": _opt(_obj({"choice": _obj({"name": _str, "pipeline": _str, "peak_threshold": _num}),
-                        # null where the tune did not map the candidate's sample ("mapped": false)
-                        "ranking": _list(_obj({"name": _str, "pipeline": _str, "peak_threshold": _num,
-                                               "registered": _opt(_count), "points3D": _opt(_count),
-                                               "score": _opt(_num)},
-                                              {"keypoints": _count, "observations": _opt(_count),
-                                               "passes": _opt(_bool), "mapped": _bool})),
+                        # version 7 ranks by tracks behind the joined images; earlier ones by keypoints
+                        # behind registration (null where the candidate's sample was not mapped)
+                        "ranking": _list(_obj({"name": _str, "pipeline": _str, "peak_threshold": _num},
+                                              {"keypoints": _count, "score": _opt(_num), "passes": _opt(_bool),
+                                               "connected": _count, "tracks3": _count, "registered": _opt(_count),
+                                               "points3D": _opt(_count), "observations": _opt(_count),
+                                               "mapped": _bool})),
                         "sample": _obj({"how": _str, "images": _list(_str), "patches": _list(_list(_str)),
-                                        "pairs": _count, "of": _count}, {"image_size": _count}),
+                                        "pairs": _count, "of": _count}, {"image_size": _count, "window": _num}),
                         "seconds": _num}, {"options": _obj({}, {"top": _count})})),
      "tune_check": _opt(_obj({"choice": _str, "best": _str, "full_order": _list(_str)},
                              {"spearman": _opt(_num), "choice_full_rank": _count}))})

@@ -23,7 +23,6 @@ reads, as COLMAP's ``geom_consistency`` does.
 from __future__ import annotations
 
 import math
-import os
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
@@ -44,7 +43,7 @@ BACKENDS = ("auto", "cpu", "cuda")
 
 
 class DenseError(Exception):
-    pass
+    exit_status = 1  # the work failed
 
 
 @dataclass
@@ -343,3 +342,10 @@ def _patch_match_cuda(out: Path, match: Path, rec: pycolmap.Reconstruction, sour
     po.filter_min_ncc = opts.stereo.filter_min_ncc
     pycolmap.patch_match_stereo(pm, options=po)
     shutil.rmtree(pm)
+
+
+def summary(res: dict[str, Any]) -> str:
+    """What ``tiepoint dense`` says of a :func:`dense_reconstruct` result."""
+    return (f"{res['dense_points']} dense points from {res['dense_images']} images; mesh {res['mesh_vertices']} "
+            f"vertices, {res['mesh_faces']} faces; {res['dense_seconds']:.1f} s\ncloud: {res['paths']['cloud']}"
+            + (f"\nmesh: {res['paths']['mesh']}" if "mesh" in res["paths"] else ""))

@@ -97,6 +97,9 @@ class SfmOptions:
     #: threshold sweep (:mod:`tiepoint.sfm.cvsift`)
     extractor: str = option("colmap", "SIFT by COLMAP (its VLFeat detector) or by OpenCV (one detection serves every "
                             "threshold of the sweep; first octave -1, no DSP-SIFT)", choices=EXTRACTORS)
+    #: the share of each image's width and height its features are taken in, centred (tune's sample: the
+    #: images at the full run's scale and noise, in a quarter of the frame at 0.5; :func:`extract_window`)
+    window: float = 1.0
 
     def __post_init__(self) -> None:
         if self.camera_model not in CAMERA_MODELS:
@@ -121,6 +124,10 @@ class SfmOptions:
             raise ValueError(f"extractor {self.extractor!r} is not one of {', '.join(EXTRACTORS)}")
         if self.extractor == "opencv" and (self.dsp or self.first_octave != -1):
             raise ValueError("OpenCV's SIFT starts at the first octave -1 and has no DSP-SIFT: use --extractor colmap")
+        if not (isinstance(self.window, (int, float)) and 0.1 <= self.window <= 1):
+            raise ValueError(f"the window of the features must be from 0.1 to 1 of the image, not {self.window!r}")
+        if self.window < 1 and self.extractor != "colmap":
+            raise ValueError("features in a window are COLMAP's own")
 
     def todict(self) -> dict[str, Any]:
         return asdict(self)
@@ -135,7 +142,7 @@ class SfmOptions:
 
     #: options added later, in a fingerprint only where they differ from these defaults (so the stages of a
     #: workspace made before they existed stay up to date)
-    LATER_FIELDS = {"extract": {"first_octave": -1, "dsp": False, "extractor": "colmap"}}
+    LATER_FIELDS = {"extract": {"first_octave": -1, "dsp": False, "extractor": "colmap", "window": 1.0}}
 
     def fields(self, stage: str) -> dict[str, Any]:
         """The options ``stage`` depends on, for its fingerprint."""
@@ -203,20 +210,79 @@ def extract(database: Path, image_dir: Path, names: list[str], opts: SfmOptions,
         part.replace(database)
         return
     pycolmap.set_random_seed(opts.seed)
-    eo = pycolmap.FeatureExtractionOptions()
-    eo.num_threads = opts.threads
-    eo.max_image_size = opts.max_image_size
-    eo.sift.max_num_features = opts.max_features
-    eo.sift.peak_threshold = opts.peak_threshold
-    eo.sift.first_octave = opts.first_octave
-    eo.sift.domain_size_pooling = opts.dsp
+    eo = _extraction_options(opts)
     mode, ro = _reader(opts)
-    pycolmap.extract_features(part, image_dir, image_names=names, camera_mode=mode, reader_options=ro,
-                              extraction_options=eo, device=pycolmap.Device.cpu)
+    if opts.window < 1:
+        from . import cvsift
+
+        cvsift.write_database(part, image_dir, sorted(names), mode, ro,
+                              lambda n: extract_window(image_dir / n, opts))
+    else:
+        pycolmap.extract_features(part, image_dir, image_names=names, camera_mode=mode, reader_options=ro,
+                                  extraction_options=eo, device=pycolmap.Device.cpu)
     # the old database's write-ahead log (left by a run killed while it matched) would be replayed onto the
     # new file by SQLite, which cannot tell they belong to different databases: it goes first
     _remove_journals(database)
     part.replace(database)
+
+
+def _extraction_options(opts: SfmOptions, max_features: int | None = None) -> pycolmap.FeatureExtractionOptions:
+    eo = pycolmap.FeatureExtractionOptions()
+    eo.num_threads = opts.threads
+    eo.max_image_size = opts.max_image_size
+    eo.sift.max_num_features = opts.max_features if max_features is None else max_features
+    eo.sift.peak_threshold = opts.peak_threshold
+    eo.sift.first_octave = opts.first_octave
+    eo.sift.domain_size_pooling = opts.dsp
+    return eo
+
+
+def extract_window(path: Path, opts: SfmOptions) -> tuple[np.ndarray, np.ndarray]:
+    """COLMAP's SIFT features of the centred window of an image that keeps
+    ``opts.window`` of its width and height: the image read and shrunk as
+    COLMAP's extraction reads it (its grey, to ``max_image_size``), COLMAP's
+    detector and descriptor (``pycolmap.Sift``, with the same options) on
+    the window, with the feature cap scaled by the window's area so that the
+    features are as dense as in the whole image; keypoints in the image's
+    own pixels, so the camera is the whole image's.  On the whole image
+    (``window`` 1) it gives exactly what ``extract_features`` stores (tested).
+    Keypoints N x 6 (COLMAP's affine form), descriptors N x 128 bytes."""
+    bitmap = pycolmap.Bitmap.read(str(path), False)
+    if bitmap is None:
+        raise ValueError(f"{path}: COLMAP cannot read it")
+    w, h = bitmap.width, bitmap.height
+    if max(w, h) > opts.max_image_size:  # as COLMAP's reader shrinks it
+        s = opts.max_image_size / max(w, h)
+        bitmap.rescale(max(1, round(w * s)), max(1, round(h * s)))
+    grey = np.asarray(bitmap.to_array())
+    sx, sy = w / grey.shape[1], h / grey.shape[0]
+    gh, gw = grey.shape
+    ww, wh = max(16, round(gw * opts.window)), max(16, round(gh * opts.window))
+    x0, y0 = (gw - ww) // 2, (gh - wh) // 2
+    cap = max(1, round(opts.max_features * (ww * wh) / (gw * gh)))
+    sift = _window_sift(opts, cap)
+    kp, desc = sift.extract(np.ascontiguousarray(grey[y0:y0 + wh, x0:x0 + ww]))
+    kp, desc = np.asarray(kp, np.float32).reshape(-1, 4), np.asarray(desc, np.float32).reshape(-1, 128)
+    scale, angle = kp[:, 2], kp[:, 3]
+    c, s_ = np.cos(angle) * scale, np.sin(angle) * scale
+    # COLMAP scales a shrunk image's keypoints back to the image's own pixels, its affine shape too
+    keypoints = np.stack([(kp[:, 0] + x0) * sx, (kp[:, 1] + y0) * sy, c * sx, -s_ * sx, s_ * sy, c * sy], 1)
+    return keypoints.astype(np.float32), np.minimum(np.round(512.0 * desc), 255).astype(np.uint8)
+
+
+_SIFTS: dict[tuple, Any] = {}
+
+
+def _window_sift(opts: SfmOptions, cap: int) -> Any:
+    """One ``pycolmap.Sift`` per set of options and cap in this process."""
+    import warnings
+
+    key = (opts.max_image_size, opts.peak_threshold, opts.first_octave, opts.dsp, cap)
+    if key not in _SIFTS:
+        with warnings.catch_warnings():  # pycolmap 4.2 calls it deprecated; its replacement takes no arrays
+            warnings.simplefilter("ignore", DeprecationWarning)
+            _SIFTS[key] = pycolmap.Sift(_extraction_options(opts, cap), pycolmap.Device.cpu)
+    return _SIFTS[key]
 
 
 def _reader(opts: SfmOptions) -> tuple[Any, pycolmap.ImageReaderOptions]:

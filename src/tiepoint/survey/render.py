@@ -48,7 +48,6 @@ import hashlib
 import io
 import json
 import math
-import os
 import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
