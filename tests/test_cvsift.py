@@ -130,3 +130,68 @@ def test_pairs_matched_in_chunks_give_the_database_of_one_call(tmp_path, monkeyp
             db.close()
 
     assert geometries(one) == geometries(many) and geometries(one)[1] > 0
+
+
+# ------------------------------------------------ COLMAP's SIFT in a window (tune's sample, issue 26)
+
+
+def _db_features(database):
+    db = pycolmap.Database.open(database)
+    try:
+        im = db.read_all_images()[0]
+        return np.asarray(db.read_keypoints(im.image_id)), np.asarray(db.read_descriptors(im.image_id).data)
+    finally:
+        db.close()
+
+
+@pytest.mark.parametrize("size, dsp", [(3200, False), (200, False), (3200, True)])
+def test_the_whole_window_is_colmaps_own_extraction(tmp_path, size, dsp):
+    """``extract_window`` at window 1 gives what COLMAP's extract_features
+    stores for the image: the same keypoints (to float32 rounding of the
+    affine shape) and the same descriptor bytes; shrunk to 200 px too (COLMAP
+    scales the keypoints back), and with DSP-SIFT."""
+    from tiepoint.sfm import reconstruct as R
+
+    folder = _scene(tmp_path, n=1)
+    opts = R.SfmOptions(max_image_size=size, dsp=dsp)
+    R.extract(tmp_path / "db.db", folder, ["0.jpg"], opts)
+    kp, desc = _db_features(tmp_path / "db.db")
+    k2, d2 = R.extract_window(folder / "0.jpg", opts)
+    assert len(kp) > 50 and kp.shape == k2.shape
+    assert np.abs(kp[:, :2] - k2[:, :2]).max() == 0 and np.abs(kp - k2).max() < 1e-4
+    assert np.array_equal(desc, d2)
+
+
+def test_a_window_takes_the_centre_at_the_full_density(tmp_path):
+    """Window 0.5: keypoints only in the centred half of the width and of
+    the height, in the image's own pixels; the cap scaled by the area; and
+    written through the extract stage, the database's camera is the whole
+    image's."""
+    from tiepoint.sfm import reconstruct as R
+
+    folder = _scene(tmp_path, n=2)
+    whole = R.extract_window(folder / "0.jpg", R.SfmOptions())[0]
+    half = R.extract_window(folder / "0.jpg", R.SfmOptions(window=0.5))[0]
+    assert half[:, 0].min() >= 80 and half[:, 0].max() <= 240 and half[:, 1].min() >= 60 and half[:, 1].max() <= 180
+    inside = (whole[:, 0] >= 80) & (whole[:, 0] <= 240) & (whole[:, 1] >= 60) & (whole[:, 1] <= 180)
+    assert 0.6 * inside.sum() <= len(half) <= 1.4 * inside.sum()  # about the same keypoints there (borders aside)
+    capped = R.extract_window(folder / "0.jpg", R.SfmOptions(window=0.5, max_features=400))[0]
+    assert len(capped) <= 2 * 100  # 400 x a quarter, with second orientations
+    R.extract(tmp_path / "w.db", folder, ["0.jpg", "1.jpg"], R.SfmOptions(window=0.5))
+    R.extract(tmp_path / "full.db", folder, ["0.jpg", "1.jpg"], R.SfmOptions())
+
+    def cameras(path):
+        db = pycolmap.Database.open(path)
+        try:
+            return [(c.width, c.height, list(c.params)) for c in db.read_all_cameras()]
+        finally:
+            db.close()
+
+    assert cameras(tmp_path / "w.db") == cameras(tmp_path / "full.db")  # the EXIF focal length of the whole image
+    assert cameras(tmp_path / "w.db")[0][:2] == (320, 240)
+    assert np.array_equal(_db_features(tmp_path / "w.db")[0], half)
+    for bad in (0.05, 1.5, "half"):
+        with pytest.raises(ValueError, match="window"):
+            R.SfmOptions(window=bad)
+    with pytest.raises(ValueError, match="window"):
+        R.SfmOptions(window=0.5, extractor="opencv")
