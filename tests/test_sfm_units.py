@@ -204,3 +204,27 @@ def test_registration_in_a_sample_is_counted_per_patch():
     whole = [_seeing(list("abcdefghij"), 25)]  # one model across both patches counts in each
     assert patch_registration(whole, patches)[0] == set("abcdefghij") and patch_registration(whole, patches)[1] == 25
     assert patch_registration([_seeing(["a", "b", "c", "d"], 3)], patches) == (set(), 0, 0)  # degenerate: nothing
+
+
+def test_the_first_octave_follows_the_size_the_images_are_read_at():
+    """Issue 29: COLMAP's doubled first octave costs 6.8 times the time at
+    2,000 px for the same capped features; it stays below 1,000 px."""
+    from tiepoint.sfm.reconstruct import OCTAVE_ZERO_FROM, SfmOptions
+
+    assert OCTAVE_ZERO_FROM == 1000
+    auto = SfmOptions()
+    assert auto.first_octave is None
+    assert [auto.octave_for(s) for s in (500, 640, 999, 1000, 4272, None)] == [-1, -1, -1, 0, 0, -1]
+    assert SfmOptions(max_image_size=800).octave_for(4272) == -1  # read at 800 px: copr's validations unchanged
+    assert SfmOptions(first_octave=-1).octave_for(4272) == -1  # said: kept
+    assert SfmOptions(first_octave=0).octave_for(500) == 0
+    assert SfmOptions(extractor="opencv").octave_for(4272) == -1  # OpenCV's SIFT always doubles
+    # the default below the size is the old -1 in the stage's fingerprint: workspaces made before resume
+    from dataclasses import replace
+
+    resolved = replace(auto, first_octave=auto.octave_for(500))  # as the extract stage resolves it
+    assert resolved.fields("extract") == SfmOptions(first_octave=-1).fields("extract")
+    assert "first_octave" not in resolved.fields("extract")
+    assert "first_octave" in SfmOptions(first_octave=0).fields("extract")
+    with pytest.raises(ValueError, match="first octave"):
+        SfmOptions(first_octave=2)

@@ -178,9 +178,8 @@ def test_candidates_and_the_refine_round():
     assert by["amce+sift-0.001+dsp"] == Candidate("amce+sift-0.001+dsp", "p-amce", 0.001, (("dsp", True),))
     assert by["sift-0.001+dsp"] == Candidate("sift-0.001+dsp", "", 0.001, (("dsp", True),))  # the control's too
     assert {"clahe+sift-0.001", "clahe+dsp", "clahe+sift-0.001+dsp", "amce-clahe-first", "clahe-clip2"} <= set(by)
-    assert not any("octave0" in n or "half" in n for n in by)  # small images: not tried (they lost there)
+    assert not any("half" in n for n in by)  # small images: not tried (it lost there)
     large = {c.name: c for c in second_round(ranked, first, base, size=1600)}
-    assert large["amce+octave0"].detector == (("first_octave", 0),)
     assert large["amce+half"].detector == (("max_image_size", 800),)
     # where the original's own threshold beats the sweep: no lowered threshold, DSP-SIFT still
     flat = [ranked[3], ranked[0], ranked[2], ranked[1]]
@@ -384,7 +383,7 @@ def test_killed_tune_resumes_to_the_same_ranking(survey, tmp_path):
 
 
 @pytest.mark.slow
-def test_compare_auto_runs_the_top_the_original_and_the_control(survey, tmp_path):
+def test_compare_auto_runs_the_top_the_original_and_the_control(survey, tmp_path, capsys):
     from tiepoint.cli import main
 
     ws = tmp_path / "ws"
@@ -404,6 +403,9 @@ def test_compare_auto_runs_the_top_the_original_and_the_control(survey, tmp_path
     assert check["choice"] == tuned["choice"]["name"] and set(check["full_order"]) == set(names)
     assert -1 <= check["spearman"] <= 1 and check["choice_full_rank"] >= 1
     assert "Tune" in (ws / "tables.md").read_text()
+    err = capsys.readouterr().err
+    assert "compare --auto: tune took" in err and "to enhance, extract and match at the sample's pace" in err
+    assert "left at this pace" in err  # said as each full variant but the last finishes
 
 
 @pytest.mark.slow
@@ -418,3 +420,29 @@ def test_a_resumed_tune_keeps_the_time_of_the_run_that_computed_it(survey, tmp_p
     b = json.loads(again.stdout)
     assert b["resumed"] is True and b["seconds"] == a["seconds"] and b["stage_seconds"] == a["stage_seconds"]
     assert b["resume_seconds"] < a["seconds"] and b["ranking"] == a["ranking"]
+
+
+def test_the_full_runs_are_estimated_from_the_samples_pace_by_hand(tmp_path):
+    """compare --auto says how long its full runs will take: per candidate
+    the enhancement per image as on the sample, the extraction per image
+    over the window's share of the pixels, the matching per pair over the
+    share of the features squared."""
+    from tiepoint.experiment.options import ExperimentOptions
+    from tiepoint.experiment.tune import full_estimate
+    from tiepoint.experiment.workspace import Workspace
+    from tiepoint.sfm.reconstruct import SfmOptions
+
+    ws = Workspace(tmp_path / "ws")
+    folder = ws.tune / "variants" / "clahe"
+    folder.mkdir(parents=True)
+    (folder / "stages.json").write_text(json.dumps({"enhance": {"seconds": 2.0}, "extract": {"seconds": 4.0},
+                                                    "match": {"seconds": 1.0}}))
+    tuned = {"sample": {"images": list("abcd"), "pairs": 6, "window": 0.5, "of": 10}}
+    opts = ExperimentOptions(jobs=1, sfm=SfmOptions())
+    # 10 images, exhaustive: 45 pairs. 2 / 4 x 10 = 5; 4 / 4 / 0.25 x 10 = 40; 1 / 6 / 0.0625 x 45 = 120
+    assert full_estimate(ws, tuned, 10, [{"name": "clahe"}], opts) == pytest.approx(165)
+    big = full_estimate(ws, tuned, 200, [{"name": "clahe"}], ExperimentOptions(jobs=1, sfm=SfmOptions(neighbours=12)))
+    assert big == pytest.approx(2 / 4 * 200 + 4 / 4 / 0.25 * 200 + 1 / 6 / 0.0625 * 200 * 12)  # spatial: 12 each
+    assert full_estimate(ws, tuned, 10, [{"name": "clahe"}, {"name": "he"}], opts) is None  # he has no record
+    (folder / "stages.json").write_text(json.dumps({"extract": {"seconds": "soon"}, "match": {"seconds": 1.0}}))
+    assert full_estimate(ws, tuned, 10, [{"name": "clahe"}], opts) is None  # edited by hand: no estimate

@@ -26,3 +26,11 @@ def printable(text: object) -> str:
     ``\\x1b``, ``\\u202e``), so it prints as one line and cannot steer the
     terminal; other text, backslashes included, is unchanged."""
     return _UNPRINTABLE.sub(_escape, str(text))
+
+
+def duration(seconds: float) -> str:
+    """A time, as a progress line says it: seconds below a minute and a
+    half, minutes below an hour and a half, then hours."""
+    if seconds >= 5400:
+        return f"{seconds / 3600:.1f} h"
+    return f"{seconds / 60:.0f} min" if seconds >= 90 else f"{seconds:.0f} s"

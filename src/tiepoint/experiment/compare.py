@@ -27,6 +27,7 @@ import json
 import math
 import platform
 import time
+from concurrent.futures import as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import replace
 from pathlib import Path
@@ -41,6 +42,7 @@ from ..io.files import room_problem, write_atomic, write_json
 from ..runtime import FolderInUse, dask_client, pool_size, process_pool
 from ..sfm import reconstruct as R
 from ..sfm.ledger import StageError, StageRun
+from ..text import duration
 from . import look
 from . import stages as S
 from .context import StageContext, log as default_log
@@ -153,10 +155,14 @@ class Experiment:
         if self.opts.scheduler is not None:
             return self._run_dask(specs), len(specs)
         jobs = pool_size(self.opts.jobs, len(specs), VARIANT_MEMORY)
+        pace = Pace(len(specs), jobs, self.log)
         if jobs > 1:
             with process_pool(jobs, colmap_log=int(pycolmap.logging.minloglevel)) as pool:
-                return list(pool.map(_run_in_process, [(self.ctx, s) for s in specs])), jobs
-        return [run_variant(self.ctx, s) for s in specs], jobs
+                futures = [pool.submit(run_variant, self.ctx, s) for s in specs]
+                for f in as_completed(futures):
+                    pace.done(f.result())
+                return [f.result() for f in futures], jobs
+        return [pace.done(run_variant(self.ctx, s)) for s in specs], jobs
 
     def _gcp_record(self) -> dict[str, Any] | None:
         gcp = self.gcp
@@ -243,6 +249,27 @@ def _task_key(variant: str, step: str) -> str:
     return f"tiepoint-{variant}-{step}-{os.getpid()}-{time.time_ns()}"
 
 
+class Pace:
+    """The time an experiment has left, said as each variant finishes: the
+    variants still to run at the pace of those done so far (their seconds,
+    ``jobs`` at once); nothing for a variant that was only read back."""
+
+    def __init__(self, total: int, jobs: int, log: Callable[[str], None]):
+        self.total, self.jobs, self.log = total, max(1, jobs), log
+        self.finished, self.ran = 0, []
+
+    def done(self, result: dict[str, Any]) -> dict[str, Any]:
+        self.finished += 1
+        if result.get("run_seconds", 0) > 1:
+            self.ran.append(float(result["run_seconds"]))
+        left = self.total - self.finished
+        if left and self.ran:
+            eta = sum(self.ran) / len(self.ran) * math.ceil(left / self.jobs)
+            self.log(f"  {result['name']} done ({self.finished} of {self.total} variants): about "
+                     f"{duration(eta)} left at this pace")
+        return result
+
+
 def run_variant(ctx: StageContext, spec: VariantSpec) -> dict[str, Any]:
     """Every step of one variant (:func:`~tiepoint.experiment.stages.plan`),
     in this process, then its results."""
@@ -253,9 +280,6 @@ def run_variant(ctx: StageContext, spec: VariantSpec) -> dict[str, Any]:
     runs = S.run_steps(ctx, spec, S.plan(ctx, spec))
     return variant_results(ctx, spec, runs, time.perf_counter() - t0)
 
-
-def _run_in_process(job: tuple[StageContext, VariantSpec]) -> dict[str, Any]:
-    return run_variant(*job)
 
 
 def _step_task(ctx: StageContext, level: int, spec: VariantSpec, step: S.Step, *deps: StageRun) -> StageRun:

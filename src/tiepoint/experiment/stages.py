@@ -33,7 +33,7 @@ variant's row in ``results.json``.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
@@ -43,10 +43,11 @@ import pycolmap
 from .. import __version__
 from ..io.colmap_arrays import load_points, ply_counts
 from ..io.files import fingerprint
-from ..io.images import ImageError, read_image
+from ..io.images import ImageError, long_side, read_image
 from ..metrics import metrics
 from ..sfm import reconstruct as R
 from ..sfm.ledger import StageError, StageRun, listing, run_stage
+from ..text import duration
 from ..geo.service import Fitted, fit as fit_model
 from .context import StageContext
 from .options import VariantSpec
@@ -124,6 +125,8 @@ def extract(ctx: StageContext, spec: VariantSpec, seed: None = None, deps: Deps 
     v = ctx.ws.variant(spec.name)
     image_dir, names = ctx.image_dir(spec), ctx.names_of(spec)
     sfm = ctx.sfm(spec)
+    if sfm.first_octave is None:  # the default: by the size the images are read at
+        sfm = replace(sfm, first_octave=sfm.octave_for(long_side(image_dir, names)))
     listed = listing(image_dir, names, ctx.ws.digests)
     # the images by their content only, so a moved workspace or a survey copied again resumes
     key = fingerprint(["extract", pycolmap.__version__, listed, sfm.fields("extract")])
@@ -157,13 +160,9 @@ def _progress(ctx: StageContext, who: str, what: str, every: float = 30.0, unit:
         said[0] = seconds
         left = seconds / max(done, 1) * (total - done)
         ctx.log(f"  {who}: {what} {done}/{total} {unit}, {seconds / max(done, 1):.2g} s each"
-                + (f", about {_duration(left)} left" if done < total else ""))
+                + (f", about {duration(left)} left" if done < total else ""))
 
     return report
-
-
-def _duration(seconds: float) -> str:
-    return f"{seconds / 60:.0f} min" if seconds >= 90 else f"{seconds:.0f} s"
 
 
 def match(ctx: StageContext, spec: VariantSpec, seed: None, deps: Deps) -> StageRun:

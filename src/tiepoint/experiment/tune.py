@@ -29,9 +29,8 @@ sample, instead of reconstructing every candidate in full.
    lowered threshold of the sweep, with DSP-SIFT and with both, the
    sweep's best with DSP-SIFT, the two enhancements' parameter neighbours
    (CLAHE's clip, the proposed method without its bilateral filter, AMCE's
-   other order), and for images read at 1,000 px or more the leader with
-   the first octave 0 and at half size (:func:`second_round`); everything
-   is ranked together.
+   other order), and for images read at 1,000 px or more the leader read
+   at half size (:func:`second_round`); everything is ranked together.
 
 What the score predicts is the sparse result of the full run with the same
 options: registered images and 3D points.  It does not predict dense
@@ -69,6 +68,7 @@ from .context import StageContext, log as default_log, refuse_overlap
 from .options import PROCESS_DIED, ExperimentError, ExperimentOptions, VariantSpec, WorkFailed, reserved
 from .results import TUNE_GATE, TUNE_RANKED_BY
 from .workspace import Workspace
+from ..text import duration
 
 SWEEP = (0.004, 0.002, 0.001)
 #: the mapping seeds of compare --auto's finalists (the choice, the control, the original) unless --repeats says
@@ -173,9 +173,10 @@ def _unique(cands: list[Candidate]) -> list[Candidate]:
 #: DSP-SIFT (COLMAP's domain_size_pooling) as a candidate's detector option
 DSP = (("dsp", True),)
 #: from this size (longest side, px, as the full run reads the images) the refine round also tries the leader
-#: with the first octave 0 and at half size: the detector study (docs/tune.md) found both lost 15 to 45 % of the
-#: points on night sets read at 500 to 640 px, and won on one read at 1,536 px (issue 26)
-LARGE = 1000
+#: read at half size: the detector study (docs/tune.md) found it lost 15 to 45 % of the points on night sets read
+#: at 500 to 640 px, and won on one read at 1,536 px (issue 26).  The first octave 0, which won there too, is
+#: the default from that size (:data:`~tiepoint.sfm.reconstruct.OCTAVE_ZERO_FROM`)
+LARGE = R.OCTAVE_ZERO_FROM
 
 
 def second_round(ranked: list[dict[str, Any]], have: list[Candidate], base: float,
@@ -206,8 +207,6 @@ def second_round(ranked: list[dict[str, Any]], have: list[Candidate], base: floa
     if size >= LARGE and ranked:
         lead = ranked[0]
         det = dict(lead.get("detector") or {})
-        out.append(Candidate(f"{lead['name']}+octave0", lead["pipeline"], lead["peak_threshold"],
-                             tuple(sorted({**det, "first_octave": 0}.items()))))
         out.append(Candidate(f"{lead['name']}+half", lead["pipeline"], lead["peak_threshold"],
                              tuple(sorted({**det, "max_image_size": size // 2}.items()))))
     known = {c.key for c in have}
@@ -524,8 +523,10 @@ def draw_sample(probe: StageContext, ws: Workspace, opts: TuneOptions, log: Call
     pairs_file = ws.pairs(f"tune-{fingerprint(sample.pairs)}")
     if not pairs_file.exists():
         P.write_pairs(pairs_file, sample.pairs)
+    window = (f", features in a centred window of {100 * opts.window:.0f} % of their width and height"
+              if opts.window < 1 else "")
     log(f"tune: sample of {len(sample.images)} of {len(names)} images ({sample.how}, {len(sample.patches)} "
-        f"patches, {len(sample.pairs)} pairs), features at up to {px} px")
+        f"patches, {len(sample.pairs)} pairs), read at up to {px} px{window}")
     return Drawn(sample, px, pairs_file, neighbours is not None, side)
 
 
@@ -780,6 +781,39 @@ def bore_out(tuned: dict[str, Any], results: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def full_estimate(ws: Workspace, tuned: dict[str, Any], names: int, cands: list[dict[str, Any]],
+                  opts: ExperimentOptions) -> float | None:
+    """About how long the full runs of ``cands`` over ``names`` images take
+    to enhance, extract and match, at the pace their samples took: the
+    enhancement per image as on the sample (it enhanced the whole images),
+    the extraction per image over the window's share of the pixels, the
+    matching per pair over the window's share of the features squared
+    (each pair compares every feature of one image with the other's), for
+    the pairs the full run matches; shared by ``opts.jobs`` processes.
+    Mapping is not in it (the sample is not mapped).  None where a
+    candidate's sample record is missing."""
+    s = tuned["sample"]
+    w = float(s.get("window", 1.0)) ** 2
+    k, pairs = max(len(s["images"]), 1), max(s["pairs"], 1)
+    sfm = opts.sfm
+    if names <= R.EXHAUSTIVE_UP_TO and sfm.matcher in ("auto", "exhaustive"):
+        full_pairs = names * (names - 1) / 2
+    else:
+        full_pairs = names * (sfm.sequential_overlap if sfm.matcher == "sequential" else sfm.neighbours)
+    total = 0.0
+    for c in cands:
+        st = Workspace(ws.tune).variant(c["name"]).stages()
+        try:  # a record edited by hand, or of another kind: no estimate rather than a wrong one
+            secs = {k_: float(st[k_]["seconds"]) if k_ in st else 0.0 for k_ in ("enhance", "extract", "match")}
+        except (KeyError, TypeError, ValueError):
+            return None
+        if "extract" not in st or "match" not in st or not all(map(math.isfinite, secs.values())):
+            return None
+        total += (secs["enhance"] / k * names + secs["extract"] / k / w * names
+                  + secs["match"] / pairs / (w * w) * full_pairs)
+    return total / pool_size(opts.jobs, len(cands))
+
+
 def auto_compare(images: str | Path, workspace: str | Path, opts: ExperimentOptions, tune_opts: TuneOptions,
                  top: int = 2, command: str = "", log: Callable[[str], None] = default_log) -> dict[str, Any]:
     """``compare --auto``: ``tune``, then the full experiment of the original,
@@ -792,6 +826,11 @@ def auto_compare(images: str | Path, workspace: str | Path, opts: ExperimentOpti
         tuned = tune(images, ws.root, replace(tune_opts, top=top), log)
         full = replace(opts, candidates=full_candidates(tuned, top), methods=[], pipelines={}, thresholds=[])
         log(f"tune chose {tuned['choice']['name']}; full runs: {', '.join(c['name'] for c in full.candidates)}")
+        eta = full_estimate(ws, tuned, tuned["sample"]["of"], full.candidates, full)
+        if eta is not None:
+            log(f"compare --auto: tune took {duration(tuned['seconds'])}; the full runs of {len(full.candidates)} "
+                f"variants over {tuned['sample']['of']} images: about {duration(eta)} to enhance, extract and match "
+                f"at the sample's pace, then {full.repeats} mapping(s) each")
 
         def annotate(doc: dict[str, Any]) -> None:
             doc["tune"] = tuned

@@ -12,7 +12,7 @@ import re
 import shutil
 import time
 import uuid
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +40,12 @@ MAPPERS = ("auto", "incremental", "global", "hierarchical")
 #: ``mapper="auto"`` maps this many images or more with the global mapper: the two cost the same up to
 #: 208 images and the global one was faster and closer to the true cameras at 414 (docs/scale.md)
 GLOBAL_FROM = 200
+
+
+#: the longest side (px, as the images are read) from which SIFT starts at the image's own size by default
+#: (first octave 0): at 2,000 px COLMAP's doubling costs 6.8 times the time for the same capped features
+#: (docs/scale.md); below, the doubled octave finds the small features a small image needs
+OCTAVE_ZERO_FROM = 1000
 
 
 @dataclass
@@ -88,8 +94,10 @@ class SfmOptions:
                                   "alike far apart in time", off="--no-loop-detection")
     #: SIFT's first octave: COLMAP's -1 doubles the image before the pyramid (four times the pixels); 0 starts at
     #: the image's own size
-    first_octave: int = option(-1, "SIFT's first octave: -1 (COLMAP's) doubles the image before the pyramid, 0 "
-                               "starts at its own size (a quarter of the pixels)", valid=Range(-1, 1))
+    first_octave: int | None = option(None, "SIFT's first octave: -1 (COLMAP's) doubles the image before the "
+                                      "pyramid, 0 starts at its own size (a quarter of the pixels); default: -1 for "
+                                      f"images read below {OCTAVE_ZERO_FROM:,} px, 0 from there (docs/scale.md)",
+                                      kind=int, valid=Range(-1, 1))
     #: DSP-SIFT: descriptors pooled over several scales (COLMAP's ``domain_size_pooling``)
     dsp: bool = option(False, "DSP-SIFT: descriptors pooled over several scales (COLMAP's domain_size_pooling; "
                        "slower, and more matches on dark and noisy images)")
@@ -110,7 +118,7 @@ class SfmOptions:
             raise ValueError(f"mapper {self.mapper!r} is not one of {', '.join(MAPPERS)}")
         if not self.peak_threshold > 0:
             raise ValueError("SIFT peak threshold must be positive")
-        if self.first_octave not in (-1, 0, 1):
+        if self.first_octave is not None and self.first_octave not in (-1, 0, 1):
             raise ValueError(f"SIFT first octave must be -1, 0 or 1, not {self.first_octave!r}")
         for name, low, high in (("max_image_size", 1, None), ("max_features", 1, None), ("threads", 1, 1024),
                                 ("sequential_overlap", 1, None), ("seed", 0, 2**32 - 1), ("min_model_size", 2, None)):
@@ -122,7 +130,7 @@ class SfmOptions:
             camera_params(self.camera_model, self.camera_params)
         if self.extractor not in EXTRACTORS:
             raise ValueError(f"extractor {self.extractor!r} is not one of {', '.join(EXTRACTORS)}")
-        if self.extractor == "opencv" and (self.dsp or self.first_octave != -1):
+        if self.extractor == "opencv" and (self.dsp or self.first_octave not in (None, -1)):
             raise ValueError("OpenCV's SIFT starts at the first octave -1 and has no DSP-SIFT: use --extractor colmap")
         if not (isinstance(self.window, (int, float)) and 0.1 <= self.window <= 1):
             raise ValueError(f"the window of the features must be from 0.1 to 1 of the image, not {self.window!r}")
@@ -131,6 +139,17 @@ class SfmOptions:
 
     def todict(self) -> dict[str, Any]:
         return asdict(self)
+
+    def octave_for(self, side: int | None) -> int:
+        """The first octave of images whose longest side is ``side`` (None:
+        not known): the one set, else -1 below :data:`OCTAVE_ZERO_FROM` px
+        as read (the smaller of ``side`` and ``max_image_size``) and 0 from
+        there; OpenCV's SIFT always starts at -1."""
+        if self.first_octave is not None:
+            return self.first_octave
+        if self.extractor == "opencv" or side is None:
+            return -1
+        return 0 if min(side, self.max_image_size) >= OCTAVE_ZERO_FROM else -1
 
     #: the options each stage's result depends on (its fingerprint fields)
     STAGE_FIELDS = {
@@ -200,6 +219,10 @@ def extract(database: Path, image_dir: Path, names: list[str], opts: SfmOptions,
     (``opts.extractor == "opencv"``) by OpenCV from the ``shared``
     detections (:mod:`.cvsift`)."""
     database = Path(database)
+    if opts.first_octave is None:
+        from ..io.images import long_side
+
+        opts = replace(opts, first_octave=opts.octave_for(long_side(image_dir, names)))
     database.parent.mkdir(parents=True, exist_ok=True)
     part = database.with_name(database.stem + ".part" + database.suffix)
     part.unlink(missing_ok=True)
@@ -251,6 +274,7 @@ def extract_window(path: Path, opts: SfmOptions) -> tuple[np.ndarray, np.ndarray
     if bitmap is None:
         raise ValueError(f"{path}: COLMAP cannot read it")
     w, h = bitmap.width, bitmap.height
+    opts = replace(opts, first_octave=opts.octave_for(max(w, h)))
     if max(w, h) > opts.max_image_size:  # as COLMAP's reader shrinks it
         s = opts.max_image_size / max(w, h)
         bitmap.rescale(max(1, round(w * s)), max(1, round(h * s)))
