@@ -542,7 +542,7 @@ def test_frames_never_replace_a_file_they_did_not_write(tmp_path, capsys):
     mine.write_bytes(b"my photo")
     assert main(["frames", str(video), str(out), "--every", "2"]) == 2
     lines = _err_lines(capsys)
-    assert len(lines) == 1 and "frame_000004.jpg" in lines[0] and "not written by tiepoint frames" in lines[0]
+    assert len(lines) == 1 and "frame_000004.jpg" in lines[0] and "a file Tiepoint did not write" in lines[0]
     assert mine.read_bytes() == b"my photo" and [p.name for p in out.glob("*.jpg")] == ["frame_000004.jpg"]
     mine.unlink()
     assert main(["frames", str(video), str(out), "--every", "2"]) == 0

@@ -98,9 +98,10 @@ def _refuse_foreign(out_dir: Path, names: list[str], record: dict[str, str | Non
                 not p.is_file() or sha256_file(p) != record[n])))):
             foreign.append(n)
     if foreign:
-        more = f" and {len(foreign) - 1} more" if len(foreign) > 1 else ""
-        raise VideoError(f"{out_dir / foreign[0]}{more}: not written by tiepoint frames, refusing to replace it "
-                         "(choose another output folder, or --overwrite)")
+        more = f" (and {len(foreign) - 1} more)" if len(foreign) > 1 else ""
+        raise VideoError(f"{out_dir / foreign[0]}: a file Tiepoint did not write (it is not in "
+                         f"{out_dir / FRAMES_RECORD}, or it changed since){more}; refusing to replace it: move it "
+                         "away, choose another output folder, or pass --overwrite")
 
 
 def extract_frames(video: str | Path, out_dir: str | Path, every: int | None = None, fps: float | None = None,
