@@ -98,3 +98,15 @@ def test_the_command_line_only_parses():
     up = [f"{m} imports {t}" for m, ts in edges.items() if not m.startswith(("tiepoint.cli", "tiepoint.__main__"))
           for t in ts if t.startswith("tiepoint.cli")]
     assert up == []
+
+
+def test_the_command_line_is_thin():
+    """Issue 28's goal: the command line under 700 lines (it was 1,075),
+    and no command catches the library's errors itself: ``cli.main`` maps
+    them to their exit status in one place."""
+    files = sorted((ROOT / "cli").glob("*.py"))
+    lines = sum(len(p.read_text().splitlines()) for p in files)
+    assert lines < 700, f"{lines} lines in tiepoint/cli"
+    catching = [f"{p.name}:{node.lineno}" for p in files if p.name != "__init__.py"
+                for node in ast.walk(ast.parse(p.read_text())) if isinstance(node, ast.ExceptHandler)]
+    assert catching == []
