@@ -2,7 +2,7 @@
 image, today's settings against faster ones, in the same run (docs/scale.md).
 
     python benchmarks/bench_survey_scale.py SURVEY WORKDIR [--sizes 165] [--configs today,fast]
-        [--methods clahe --threshold 0.002] [--mapper global] [--jobs 2]
+        [--methods clahe --thresholds 0.002] [--mapper global] [--matcher spatial] [--jobs 2] [--threads 1]
 
 SURVEY is a folder of GPS-tagged images (the bright renders of ``tiepoint
 demo WS --images 400 --image-size 2000x1500 --render-only``, or a real
@@ -14,10 +14,11 @@ stage come from the stages' own records.  Configurations:
 
 * ``today``: the defaults of 22 December 2026 (COLMAP's SIFT from the first
   octave -1, 8,192 features, 20 neighbours);
-* ``fast``: the levers this benchmark chose (--first-octave 0 on COLMAP's
-  SIFT, and --neighbours, --max-features as given);
+* ``default``: today's defaults (the first octave by the size the images
+  are read at: 0 from 1,000 px);
+* ``fast``: the levers as given (``--fast``, JSON);
 * ``opencv``: OpenCV's SIFT, one detection for the sweep (--extractor opencv);
-* ``octave0``, ``n12``, ``f4096``: one lever at a time.
+* ``n12``, ``f4096``: one lever at a time on top of ``default``.
 
 Prints one Markdown row per run, and the ratios against ``today`` of the
 same size; writes WORKDIR/scale.json.
@@ -27,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -40,8 +40,8 @@ from tiepoint.sfm.reconstruct import SfmOptions
 import pycolmap  # noqa: E402
 
 CONFIGS = {
-    "today": {},
-    "octave0": {"first_octave": 0},
+    "today": {"first_octave": -1},
+    "default": {},
     "n12": {"neighbours": 12},
     "f4096": {"max_features": 4096},
     "opencv": {"extractor": "opencv"},
@@ -51,20 +51,32 @@ CONFIGS = {
 def stage_seconds(ws: Path) -> dict[str, float]:
     """Summed recorded seconds per stage kind over every variant."""
     out: dict[str, float] = {}
+    for stages in variant_seconds(ws).values():
+        for kind, v in stages.items():
+            out[kind] = out.get(kind, 0.0) + v
+    return out
+
+
+def variant_seconds(ws: Path) -> dict[str, dict[str, float]]:
+    """Each variant's recorded seconds per stage kind."""
+    out: dict[str, dict[str, float]] = {}
     for rec in (ws / "variants").glob("*/stages.json"):
+        mine = out.setdefault(rec.parent.name, {})
         for name, r in json.loads(rec.read_text()).items():
             kind = name.split("-")[0]
-            out[kind] = out.get(kind, 0.0) + float(r.get("seconds", 0.0))
+            mine[kind] = mine.get(kind, 0.0) + float(r.get("seconds", 0.0))
     return out
 
 
 def run(images: Path, names: list[str], ws: Path, sfm: SfmOptions, a) -> dict:
-    opts = ExperimentOptions(methods=[m for m in a.methods.split(",") if m], thresholds=[a.threshold], jobs=a.jobs,
+    thresholds = [float(t) for t in a.thresholds.split(",") if t]
+    opts = ExperimentOptions(methods=[m for m in a.methods.split(",") if m], thresholds=thresholds, jobs=a.jobs,
                              names=names, quality=False, georeference=False, sfm=sfm)
     t = time.perf_counter()
     doc = Experiment(images, ws, opts, log=lambda m: None).run(command="bench_survey_scale")
     wall = time.perf_counter() - t
     return {"wall": wall, "resumed": bool(doc["timing"].get("resumed")), "stages": stage_seconds(ws),
+            "per_variant": variant_seconds(ws),
             "variants": {v["name"]: {"registered": v["registered"], "points3D": v["points3D"], "images": v["images"],
                                      "keypoints": v["keypoints"], "pairs": v["verified_pairs"]}
                          for v in doc["variants"]}}
@@ -79,9 +91,11 @@ def main(argv: list[str]) -> None:
     ap.add_argument("--sizes", default="165")
     ap.add_argument("--configs", default="today,fast")
     ap.add_argument("--fast", default='{"first_octave": 0, "neighbours": 12}', help="the fast configuration (JSON)")
-    ap.add_argument("--methods", default="clahe")
-    ap.add_argument("--threshold", type=float, default=0.002)
+    ap.add_argument("--methods", default="clahe", help="comma-separated, '' for none")
+    ap.add_argument("--thresholds", default="0.002", help="the sweep: comma-separated, '' for none")
     ap.add_argument("--mapper", default="global")
+    ap.add_argument("--matcher", default="spatial", help="spatial (GPS) or auto (exhaustive up to 100 images)")
+    ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--max-image-size", type=int, default=3200)
     ap.add_argument("--jobs", type=int, default=2)
     add_camera_model(ap)
@@ -95,8 +109,8 @@ def main(argv: list[str]) -> None:
     for size in (int(s) for s in a.sizes.split(",")):
         names = every[:size]
         for config in a.configs.split(","):
-            sfm = SfmOptions(max_image_size=a.max_image_size, matcher="spatial", mapper=a.mapper,
-                             camera_model=a.camera_model, **configs[config])
+            sfm = SfmOptions(max_image_size=a.max_image_size, matcher=a.matcher, mapper=a.mapper,
+                             camera_model=a.camera_model, threads=a.threads, **configs[config])
             key = f"{size}-{config}"
             out[key] = {"size": size, "config": config, "options": configs[config],
                         **run(images, names, work / key, sfm, a)}

@@ -259,3 +259,28 @@ def test_degrade_checks_values_before_any_file(tmp_path, folder, capsys):
     rc, err = _run(["degrade", str(folder), str(out), "--kind", "lowlight", "--param", "gamma=-1"], capsys)
     assert rc == 2 and err == ["tiepoint: lowlight: parameter 'gamma' must be > 0, got -1.0"]
     assert not out.exists()
+
+
+def test_every_library_error_has_its_exit_status_in_one_place():
+    """Issue 28: the commands catch nothing; ``cli.main`` maps what the
+    library raises: its own errors say theirs, a bad value is the command
+    line's (2), an OSError the work's (1), anything else a bug (None: its
+    traceback shows)."""
+    from tiepoint.batch import BatchError, MetricsError
+    from tiepoint.cli import UsageError, exit_status
+    from tiepoint.experiment.options import ExperimentError, WorkFailed
+    from tiepoint.experiment.tune import NoAnswer
+    from tiepoint.geo.gcp import GcpError
+    from tiepoint.geo.georeference import GeoError
+    from tiepoint.io.video import VideoError
+    from tiepoint.report.schema import ReportError
+    from tiepoint.runtime import FolderInUse
+    from tiepoint.sfm.dense import DenseError
+    from tiepoint.survey.demo import DemoError
+
+    twos = (UsageError, FolderInUse, ValueError, ExperimentError, BatchError, MetricsError, VideoError, ReportError,
+            DemoError, GcpError)
+    ones = (WorkFailed, NoAnswer, GeoError, DenseError, OSError)
+    assert [exit_status(e("x")) for e in twos] == [2] * len(twos)
+    assert [exit_status(e("x")) for e in ones] == [1] * len(ones)
+    assert exit_status(KeyError("x")) is None and exit_status(TypeError("x")) is None

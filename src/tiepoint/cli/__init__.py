@@ -23,7 +23,7 @@ from ..text import printable
 from . import compare, demo, dense, georeference, images
 from .common import HelpFormatter, Parser, UsageError, add_camera_model
 
-__all__ = ["add_camera_model", "build_parser", "main", "UsageError"]
+__all__ = ["add_camera_model", "build_parser", "exit_status", "main", "UsageError"]
 
 #: the modules of the commands, in the order ``tiepoint --help`` lists them
 COMMANDS = (images, compare, dense, georeference, demo)
