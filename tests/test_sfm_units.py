@@ -228,3 +228,32 @@ def test_the_first_octave_follows_the_size_the_images_are_read_at():
     assert "first_octave" in SfmOptions(first_octave=0).fields("extract")
     with pytest.raises(ValueError, match="first octave"):
         SfmOptions(first_octave=2)
+
+
+def test_an_images_features_do_not_depend_on_the_threads_that_extract_the_set(tmp_path):
+    """The look extracts with every core: COLMAP's features of each image are
+    the same whether one thread or four extract the set."""
+    from PIL import Image
+
+    from tiepoint.sfm.reconstruct import SfmOptions, extract
+
+    rng = np.random.default_rng(1)
+    folder = tmp_path / "img"
+    folder.mkdir()
+    base = np.clip(rng.normal(0, 1, (300, 500)).cumsum(0).cumsum(1), -1e9, 1e9)
+    base = (255 * (base - base.min()) / (np.ptp(base) + 1e-9)).astype(np.uint8)
+    for i in range(6):
+        Image.fromarray(np.stack([base[:, 20 * i:20 * i + 320][:240]] * 3, -1)).save(folder / f"{i}.jpg")
+    names = sorted(p.name for p in folder.iterdir())
+    out = {}
+    for threads in (1, 4):
+        db = tmp_path / f"t{threads}.db"
+        extract(db, folder, names, SfmOptions(threads=threads, max_features=500))
+        d = pycolmap.Database.open(db)
+        try:
+            out[threads] = {im.name: (np.asarray(d.read_keypoints(im.image_id)).tobytes(),
+                                      np.asarray(d.read_descriptors(im.image_id).data).tobytes())
+                            for im in d.read_all_images()}
+        finally:
+            d.close()
+    assert out[1] == out[4] and len(out[1]) == 6

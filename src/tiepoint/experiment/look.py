@@ -18,6 +18,7 @@ import pycolmap
 from ..io.files import fingerprint
 from ..sfm import pairs as P
 from ..sfm import reconstruct as R
+from ..runtime import cores
 from ..sfm.ledger import listing, run_stage
 from .workspace import Workspace
 
@@ -37,8 +38,11 @@ def look(ws: Workspace, images: Path, names: list[str], sfm: R.SfmOptions, log: 
         return None if R.database_images(db) == sorted(names) else "its database is incomplete"
 
     def work() -> dict[str, Any]:
+        # every core: an image's features do not depend on how many threads extract the set (tested), and
+        # nothing else runs yet
         R.extract(db, images, names, replace(sfm, max_image_size=LOOK_SIZE, max_features=LOOK_FEATURES,
-                                             camera_params="", peak_threshold=LOOK_THRESHOLD))
+                                             camera_params="", peak_threshold=LOOK_THRESHOLD,
+                                             threads=max(sfm.threads, cores())))
         log(f"  look: low-resolution features of {len(names)} images")
         return {"images": len(names)}
 
