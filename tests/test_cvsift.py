@@ -195,3 +195,33 @@ def test_a_window_takes_the_centre_at_the_full_density(tmp_path):
             R.SfmOptions(window=bad)
     with pytest.raises(ValueError, match="window"):
         R.SfmOptions(window=0.5, extractor="opencv")
+
+
+def test_the_window_scales_the_affine_shape_as_colmap_when_x_and_y_shrink_apart(tmp_path):
+    """A 600 x 599 image read at 301 px is shrunk by 1.993 across and
+    1.997 down: COLMAP scales a keypoint's a11 and a21 by the first, a12
+    and a22 by the second (found by review: the two were swapped)."""
+    from tiepoint.sfm import reconstruct as R
+
+    rng = np.random.default_rng(2)
+    big = np.clip(rng.normal(0, 1, (599, 600)).cumsum(0).cumsum(1), -1e9, 1e9)
+    big = (255 * (big - big.min()) / (np.ptp(big) + 1e-9)).astype(np.uint8)
+    folder = tmp_path / "odd"
+    folder.mkdir()
+    Image.fromarray(np.stack([big] * 3, -1)).save(folder / "0.jpg", quality=95)
+    opts = R.SfmOptions(max_image_size=301)
+    R.extract(tmp_path / "db.db", folder, ["0.jpg"], opts)
+    kp, desc = _db_features(tmp_path / "db.db")
+    k2, d2 = R.extract_window(folder / "0.jpg", opts)
+    assert len(kp) > 20 and kp.shape == k2.shape and np.array_equal(desc, d2)
+    assert np.abs(kp - k2).max() < 1e-4
+
+
+def test_a_window_of_an_image_narrower_than_the_least_window_stays_inside_it(tmp_path):
+    from tiepoint.sfm import reconstruct as R
+
+    folder = tmp_path / "thin"
+    folder.mkdir()
+    Image.fromarray(np.random.default_rng(0).integers(0, 255, (400, 10, 3), dtype=np.uint8)).save(folder / "0.png")
+    kp, _ = R.extract_window(folder / "0.png", R.SfmOptions(window=0.5))
+    assert len(kp) == 0 or (kp[:, 0].min() >= 0 and kp[:, 0].max() <= 10)

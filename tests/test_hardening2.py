@@ -396,6 +396,8 @@ def test_a_full_disk_is_said_so_in_one_line(tmp_path, capsys):
     (["compare", "IN", "WS", "--sweep", "0,-1,nan"], "SIFT thresholds of the sweep must be between 0 and 1"),
     (["compare", "IN", "WS", "--seed", "4294967295", "--repeats", "2"], "the mapping seeds would pass 4294967295"),
     (["compare", "IN", "WS", "--camera-params", "nan"], "--camera-params 'nan': RADIAL takes 5 finite numbers"),
+    (["tune", "IN", "WS", "--extractor", "opencv"], "give --sample-window 1"),
+    (["enhance", "IN", "WS", "--method", "clahe tiles=1" + "0" * 400], "tiles"),
 ])
 def test_options_are_refused_before_any_work(tmp_path, capsys, argv, says):
     src = _photos(tmp_path / "in")
@@ -413,6 +415,8 @@ def test_options_are_refused_before_any_work(tmp_path, capsys, argv, says):
     (["compare", "IN", "WS", "--scheduler", "javascript:alert(1)"], "is not a scheduler address"),
     (["demo", "WS", "--k1", "nan"], "--k1"), (["compare", "IN", "WS", "--gcp-std-xy", "1e-300"], "--gcp-std-xy"),
     (["tune", "IN", "WS", "--patch", "2"], "--patch"),
+    (["tune", "IN", "WS", "--max-features", "1" + "0" * 400], "--max-features"),  # no OverflowError traceback
+    (["compare", "IN", "WS", "--seed", "9" * 400], "--seed"),
 ])
 def test_a_bad_option_value_names_the_option_when_parsed(tmp_path, capsys, argv, says):
     src = _photos(tmp_path / "in")
@@ -576,3 +580,83 @@ def test_frames_killed_before_its_record_is_confirmed_resume(tmp_path):
     (out / r["names"][0]).write_bytes(b"half a frame")
     again = extract_frames(video, out, every=3)
     assert again["names"] == r["names"] and (out / r["names"][0]).read_bytes()[:2] == b"\xff\xd8"
+
+
+def test_frames_keep_to_their_folder_and_their_record(tmp_path, capsys):
+    """Found by review: ``--prefix ../esc`` wrote frames outside the output
+    folder; a record that is a folder gave an error naming a temporary file;
+    a folder where an announced frame would go was taken as the frame."""
+    video = _video(tmp_path / "tunnel.avi", frames=4)
+    out = tmp_path / "frames"
+    for prefix in ("../esc", "sub/x", ".hidden", ""):
+        with pytest.raises(SystemExit) as e:
+            main(["frames", str(video), str(out), "--prefix", prefix])
+        assert e.value.code == 2 and "--prefix" in capsys.readouterr().err
+    assert not list(tmp_path.glob("esc*")) and not out.exists()
+    out.mkdir()
+    (out / ".tiepoint-frames.json").mkdir()
+    assert main(["frames", str(video), str(out)]) == 2
+    assert ".tiepoint-frames.json: not a file this command wrote" in _err_lines(capsys)[-1]
+    (out / ".tiepoint-frames.json").rmdir()
+    (out / ".tiepoint-frames.json").write_text(json.dumps({"frames": {"frame_000001.jpg": None}}))
+    (out / "frame_000001.jpg").mkdir()  # announced, but a folder stands there
+    assert main(["frames", str(video), str(out)]) == 2
+    assert "frame_000001.jpg" in _err_lines(capsys)[-1] and (out / "frame_000001.jpg").is_dir()
+
+
+def test_images_too_blank_to_sample_by_appearance_are_one_line(tmp_path, capsys):
+    """Found by review: nine black images gave faiss's traceback from the
+    vocabulary tree; now one line, exit 1."""
+    src = tmp_path / "black"
+    src.mkdir()
+    for i in range(14):
+        Image.new("RGB", (160, 120)).save(src / f"{i}.jpg")
+    assert main(["tune", str(src), str(tmp_path / "ws"), "--methods", "clahe", "--sample", "6", "--patch", "3",
+                 "--no-refine", "--jobs", "1"]) == 1
+    (line,) = _err_lines(capsys)
+    assert "too few to tell which look alike" in line and str(src) in line
+
+
+def test_a_stage_record_edited_by_hand_is_done_again_not_a_traceback(tmp_path):
+    from tiepoint.sfm.ledger import Ledger, StageRun
+
+    led = Ledger(tmp_path)
+    for bad in (None, [1], {}, "abc", float("nan"), -1, 1e400):
+        (tmp_path / "stages.json").write_text(json.dumps({"extract": {"fingerprint": "k", "seconds": bad}}))
+        assert led.done("extract", "k") is None, bad
+        assert StageRun("extract", {"seconds": bad}).seconds == 0.0
+    (tmp_path / "stages.json").write_text("[" * 200_000)  # nested past Python's recursion limit
+    assert led.stages() == {}
+    (tmp_path / "stages.json").write_text(json.dumps({"extract": {"fingerprint": "k", "seconds": 2.5}}))
+    assert led.done("extract", "k")["seconds"] == 2.5
+
+
+def test_a_resumed_tune_keeps_only_a_time_that_is_one(tmp_path):
+    from tiepoint.experiment.tune import _kept_time
+
+    doc = {"version": 7, "options": {}, "rounds": [], "sample": {}, "seconds": 1.5, "stage_seconds": {"sample": 1.0}}
+    for bad in (float("nan"), 1e300, -3, "47", None):
+        d = dict(doc)
+        _kept_time(d, {**doc, "seconds": bad}, 0.0)
+        assert d["seconds"] == 1.5 and "resumed" not in d, bad
+    d = dict(doc)
+    _kept_time(d, {**doc, "seconds": 47.0, "stage_seconds": {"sample": float("inf")}}, 0.0)
+    assert d["seconds"] == 47.0 and d["stage_seconds"] == {"sample": 1.0} and d["resume_seconds"] == 1.5
+
+
+def test_the_look_takes_its_own_detector_whatever_the_runs(tmp_path):
+    """Found by review: the look passed the run's first octave to COLMAP but
+    not into its fingerprint, so a second run with other options reused
+    features made differently; with --extractor opencv it failed."""
+    from tiepoint.experiment.look import look
+    from tiepoint.sfm.reconstruct import SfmOptions, feature_stats
+
+    src = _photos(tmp_path / "in", n=3, size=(200, 150))
+    names = sorted(p.name for p in src.iterdir())
+    counts = []
+    for k, sfm in enumerate((SfmOptions(), SfmOptions(first_octave=1), SfmOptions(extractor="opencv"),
+                             SfmOptions(dsp=True))):
+        ws = Workspace(tmp_path / f"ws{k}")
+        ws.root.mkdir()
+        counts.append(feature_stats(look(ws, src, names, sfm, lambda m: None)).keypoints_per_image)
+    assert counts[1:] == [counts[0]] * 3

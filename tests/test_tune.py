@@ -426,7 +426,7 @@ def test_the_full_runs_are_estimated_from_the_samples_pace_by_hand(tmp_path):
     """compare --auto says how long its full runs will take: per candidate
     the enhancement per image as on the sample, the extraction per image
     over the window's share of the pixels, the matching per pair over the
-    share of the features squared."""
+    share of the features."""
     from tiepoint.experiment.options import ExperimentOptions
     from tiepoint.experiment.tune import full_estimate
     from tiepoint.experiment.workspace import Workspace
@@ -439,10 +439,14 @@ def test_the_full_runs_are_estimated_from_the_samples_pace_by_hand(tmp_path):
                                                     "match": {"seconds": 1.0}}))
     tuned = {"sample": {"images": list("abcd"), "pairs": 6, "window": 0.5, "of": 10}}
     opts = ExperimentOptions(jobs=1, sfm=SfmOptions())
-    # 10 images, exhaustive: 45 pairs. 2 / 4 x 10 = 5; 4 / 4 / 0.25 x 10 = 40; 1 / 6 / 0.0625 x 45 = 120
-    assert full_estimate(ws, tuned, 10, [{"name": "clahe"}], opts) == pytest.approx(165)
+    # 10 images, exhaustive: 45 pairs. 2 / 4 x 10 = 5; 4 / 4 / 0.25 x 10 = 40; 1 / 6 / 0.25 x 45 = 30
+    assert full_estimate(ws, tuned, 10, [{"name": "clahe"}], opts) == pytest.approx(75)
     big = full_estimate(ws, tuned, 200, [{"name": "clahe"}], ExperimentOptions(jobs=1, sfm=SfmOptions(neighbours=12)))
-    assert big == pytest.approx(2 / 4 * 200 + 4 / 4 / 0.25 * 200 + 1 / 6 / 0.0625 * 200 * 12)  # spatial: 12 each
+    assert big == pytest.approx(2 / 4 * 200 + 4 / 4 / 0.25 * 200 + 1 / 6 / 0.25 * 200 * 12)  # spatial: 12 each
+    every = full_estimate(ws, tuned, 200, [{"name": "clahe"}],
+                          ExperimentOptions(jobs=1, sfm=SfmOptions(matcher="exhaustive")))
+    assert every == pytest.approx(2 / 4 * 200 + 4 / 4 / 0.25 * 200 + 1 / 6 / 0.25 * 200 * 199 / 2)
     assert full_estimate(ws, tuned, 10, [{"name": "clahe"}, {"name": "he"}], opts) is None  # he has no record
-    (folder / "stages.json").write_text(json.dumps({"extract": {"seconds": "soon"}, "match": {"seconds": 1.0}}))
-    assert full_estimate(ws, tuned, 10, [{"name": "clahe"}], opts) is None  # edited by hand: no estimate
+    for bad in ("soon", None, float("nan"), -1):
+        (folder / "stages.json").write_text(json.dumps({"extract": {"seconds": bad}, "match": {"seconds": 1.0}}))
+        assert full_estimate(ws, tuned, 10, [{"name": "clahe"}], opts) is None  # edited by hand: no estimate

@@ -62,7 +62,8 @@ def number(kind: type, valid: Range) -> Callable[[str], Any]:
             raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'}, "
                                              f"got {text!r}") from None
         if value not in valid:
-            raise argparse.ArgumentTypeError(f"must be {valid}, got {text}")
+            got = text if len(text) <= 24 else f"{text[:12]}... ({len(text)} characters)"
+            raise argparse.ArgumentTypeError(f"must be {valid}, got {got}")
         return value
 
     parse.__name__ = kind.__name__  # argparse names the type in its messages

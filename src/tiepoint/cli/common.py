@@ -152,6 +152,6 @@ def check_names(args: argparse.Namespace) -> list[str] | None:
 
 
 def tune_options(args: argparse.Namespace, sfm):
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else None
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods is not None else None
     return from_args(TuneOptions, args, methods=methods, pipelines=pipelines(args), jobs=args.jobs,
                      jpeg_quality=args.quality, sfm=sfm)

@@ -160,8 +160,9 @@ class Experiment:
             with process_pool(jobs, colmap_log=int(pycolmap.logging.minloglevel)) as pool:
                 futures = [pool.submit(run_variant, self.ctx, s) for s in specs]
                 for f in as_completed(futures):
-                    pace.done(f.result())
-                return [f.result() for f in futures], jobs
+                    if f.exception() is None:
+                        pace.done(f.result())
+                return [f.result() for f in futures], jobs  # a failure said in the variants' order
         return [pace.done(run_variant(self.ctx, s)) for s in specs], jobs
 
     def _gcp_record(self) -> dict[str, Any] | None:

@@ -19,11 +19,13 @@ from ..io.files import fingerprint
 from ..sfm import pairs as P
 from ..sfm import reconstruct as R
 from ..runtime import cores
-from ..sfm.ledger import listing, run_stage
+from ..sfm.ledger import StageError, listing, run_stage
 from .workspace import Workspace
 
 #: the look: low-resolution features of every original, a low threshold so that dark images have some too
 LOOK_SIZE, LOOK_FEATURES, LOOK_THRESHOLD = 640, 1024, 0.002
+#: the look's detector, whatever the run's (COLMAP's SIFT from the doubled first octave, whole images)
+LOOK_DETECTOR = {"extractor": "colmap", "first_octave": -1, "dsp": False, "window": 1.0}
 
 
 def look(ws: Workspace, images: Path, names: list[str], sfm: R.SfmOptions, log: Callable[[str], None]) -> Path:
@@ -35,14 +37,17 @@ def look(ws: Workspace, images: Path, names: list[str], sfm: R.SfmOptions, log: 
                        LOOK_THRESHOLD, sfm.camera_model, sfm.single_camera])
 
     def check(rec: dict) -> str | None:
-        return None if R.database_images(db) == sorted(names) else "its database is incomplete"
+        held = set(R.database_images(db))
+        lost = [n for n in names if n not in held]
+        return None if not lost else (f"{len(lost)} image(s) could not be read by COLMAP: {lost[0]}"
+                                      + (" ..." if len(lost) > 1 else ""))
 
     def work() -> dict[str, Any]:
         # every core: an image's features do not depend on how many threads extract the set (tested), and
         # nothing else runs yet
         R.extract(db, images, names, replace(sfm, max_image_size=LOOK_SIZE, max_features=LOOK_FEATURES,
                                              camera_params="", peak_threshold=LOOK_THRESHOLD,
-                                             threads=max(sfm.threads, cores())))
+                                             threads=max(sfm.threads, cores()), **LOOK_DETECTOR))
         log(f"  look: low-resolution features of {len(names)} images")
         return {"images": len(names)}
 
@@ -59,10 +64,17 @@ def neighbours(ws: Workspace, images: Path, names: list[str], sfm: R.SfmOptions,
     key = fingerprint(["neighbours", ws.stages()["look"]["fingerprint"], count, sfm.seed])
 
     def check(rec: dict) -> str | None:
-        return None if isinstance(rec.get("pairs"), list) else "its pairs are missing"
+        pairs = rec.get("pairs")
+        ok = isinstance(pairs, list) and all(
+            isinstance(p, list) and len(p) == 3 and isinstance(p[0], str) and isinstance(p[1], str)
+            and type(p[2]) is int and 0 <= p[2] < 2**31 for p in pairs)
+        return None if ok else "its pairs are missing or malformed"
 
     def work() -> dict[str, Any]:
-        weights = P.appearance_pairs(db, ws.vocab_tree, count=count, seed=sfm.seed)
+        try:
+            weights = P.appearance_pairs(db, ws.vocab_tree, count=count, seed=sfm.seed)
+        except ValueError as e:
+            raise StageError(f"{images}: {e}") from None
         log(f"  neighbours: {len(weights)} verified pairs by appearance")
         return {"pairs": [[a, b, w] for (a, b), w in sorted(weights.items())]}
 

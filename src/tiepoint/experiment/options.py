@@ -74,6 +74,9 @@ class ExperimentOptions:
     georeference: bool = True  # to the control points, or else to the images' EXIF GPS where they have it
     #: tune's sample: its patches of overlapping images, registration is counted per patch (what the log says)
     patches: list[list[str]] | None = None
+    #: the longest image side the first octave is chosen by where it is automatic (None: the images read;
+    #: tune's sample: the whole set's, so that the sample starts SIFT where the full run will)
+    octave_side: int | None = None
 
     @classmethod
     def fromdict(cls, d: dict[str, Any]) -> "ExperimentOptions":

@@ -476,6 +476,8 @@ def check_options(opts: TuneOptions) -> None:
         raise TuneError(f"the places to settle (--top) must be at least 1, not {opts.top}")
     if not 0.1 <= opts.window <= 1:
         raise TuneError(f"the sample window must be from 0.1 to 1 of the image, not {opts.window}")
+    if opts.window < 1 and opts.sfm.extractor != "colmap":
+        raise TuneError("--extractor opencv takes the sample's features from the whole images: give --sample-window 1")
     if opts.image_size and not SAMPLE_IMAGE_MIN <= opts.image_size <= opts.sfm.max_image_size:
         raise TuneError(f"the sample image size must be 0 (automatic) or from {SAMPLE_IMAGE_MIN} px to the "
                         f"full run's --max-image-size ({opts.sfm.max_image_size}), not {opts.image_size}")
@@ -485,7 +487,7 @@ def check_options(opts: TuneOptions) -> None:
 class Drawn:
     """The sample a tune drew: the images and pairs, the size its features
     are taken at (``px``), the pairs file, whether the appearance
-    neighbours chose it, and the sample images' longest side."""
+    neighbours chose it, and the set's longest side (None: unreadable headers)."""
 
     sample: Sample
     px: int
@@ -518,8 +520,9 @@ def draw_sample(probe: StageContext, ws: Workspace, opts: TuneOptions, log: Call
         if len(positions) != len(names) and not frames:
             neighbours = look.neighbours(ws, images, names, opts.sfm, max(opts.patch, 10), log)
     sample = choose_sample(names, size, opts.patch, positions, neighbours, frames)
-    side = long_side(images, sample.images)
-    px = opts.image_size or sample_image_size(opts.sfm.max_image_size, side)
+    side = long_side(images, names)  # the set's: what the full run reads, and starts SIFT by
+    px = min(opts.image_size, side) if opts.image_size and side else (
+        opts.image_size or sample_image_size(opts.sfm.max_image_size, side))
     pairs_file = ws.pairs(f"tune-{fingerprint(sample.pairs)}")
     if not pairs_file.exists():
         P.write_pairs(pairs_file, sample.pairs)
@@ -581,8 +584,8 @@ def _tune(images: Path, ws: Workspace, opts: TuneOptions, log: Callable[[str], N
         ws.tune_json.unlink(missing_ok=True)
         drawn = draw_sample(probe, ws, opts, log)
         runs.use(replace(opts, sfm=replace(opts.sfm, max_image_size=drawn.px, window=opts.window)), drawn.sample,
-                 drawn.pairs_file)
-        ranked, rounds = _rounds(runs, opts, drawn.sample, drawn.px)
+                 drawn.pairs_file, drawn.side)
+        ranked, rounds = _rounds(runs, opts, drawn.sample, sample_image_size(opts.sfm.max_image_size, drawn.side))
         warning = near_limit(ranked, round(opts.sfm.max_features * opts.window ** 2))
         if warning:
             log(f"tune: warning: {warning}")
@@ -593,7 +596,7 @@ def _tune(images: Path, ws: Workspace, opts: TuneOptions, log: Callable[[str], N
             "sample": {**drawn.sample.todict(), "of": len(probe.names), "image_size": drawn.px,
                        "window": opts.window},
             "rounds": rounds, "seed": opts.sfm.seed, "options": opts.todict(),
-            "stage_seconds": {**{k: float(ws.stages().get(k, {}).get("seconds", 0.0)) for k in ("look", "neighbours")
+            "stage_seconds": {**{k: _seconds(ws.stages().get(k)) for k in ("look", "neighbours")
                                  if drawn.by_appearance}, **runs.seconds},
             "warnings": [warning] if warning else [],
             "predicts": "registered images and sparse 3D points of a full run with the same options; "
@@ -606,6 +609,12 @@ def _tune(images: Path, ws: Workspace, opts: TuneOptions, log: Callable[[str], N
     return doc
 
 
+def _seconds(rec: Any) -> float:
+    """A stage record's time (0 where it holds none that is a number)."""
+    v = rec.get("seconds") if isinstance(rec, dict) else None
+    return float(v) if type(v) in (int, float) and math.isfinite(v) and v >= 0 else 0.0
+
+
 def _earlier_answer(ws: Workspace) -> dict[str, Any] | None:
     """The tune.json an earlier tune left (None where there is none that reads)."""
     import json
@@ -613,7 +622,7 @@ def _earlier_answer(ws: Workspace) -> dict[str, Any] | None:
     try:
         doc = json.loads(ws.tune_json.read_text())
         return doc if isinstance(doc, dict) else None
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return None
 
 
@@ -628,11 +637,13 @@ def _kept_time(doc: dict[str, Any], before: dict[str, Any] | None, ran: float) -
 
     now = json.loads(json.dumps(strict_json({k: doc[k] for k in ("version", "options", "rounds", "sample")})))
     same = before is not None and all(before.get(k) == now[k] for k in now)
-    if ran == 0.0 and same and isinstance(before.get("seconds"), (int, float)):
+    time_ = lambda v: type(v) in (int, float) and math.isfinite(v) and 0 <= v < 1e9  # a time, not an edit
+    if ran == 0.0 and same and time_(before.get("seconds")):
         doc["resume_seconds"] = doc["seconds"]
         doc["seconds"] = float(before["seconds"])
-        if isinstance(before.get("stage_seconds"), dict):
-            doc["stage_seconds"] = before["stage_seconds"]
+        kept = before.get("stage_seconds")
+        if isinstance(kept, dict) and all(isinstance(k, str) and time_(v) for k, v in kept.items()):
+            doc["stage_seconds"] = kept
         doc["resumed"] = True
 
 
@@ -673,12 +684,13 @@ class SampleRuns:
         """Stage seconds of the candidates' runs on the sample (as recorded where resumed)."""
         return {"sample": sum(self.done.values())}
 
-    def use(self, opts: TuneOptions, sample: Sample, pairs_file: Path) -> None:
-        """The sample, its pairs and the options its runs take."""
+    def use(self, opts: TuneOptions, sample: Sample, pairs_file: Path, side: int | None = None) -> None:
+        """The sample, its pairs and the options its runs take (SIFT's first
+        octave chosen by the set's longest ``side``, as the full run's)."""
         self.opts, self.sample, self.pairs_file = opts, sample, pairs_file
         eo = ExperimentOptions(names=sample.images, pairs=pairs_file, patches=sample.patches, quality=False,
                                georeference=False, jobs=1, jpeg_quality=opts.jpeg_quality, sfm=opts.sfm, methods=[],
-                               thresholds=[])
+                               thresholds=[], octave_side=side)
         self.ctx = StageContext.open(self.images, self.ws.tune, eo, self.log, inside=self.ws.root)
 
     def _work(self, c: Candidate) -> tuple:
@@ -787,30 +799,28 @@ def full_estimate(ws: Workspace, tuned: dict[str, Any], names: int, cands: list[
     to enhance, extract and match, at the pace their samples took: the
     enhancement per image as on the sample (it enhanced the whole images),
     the extraction per image over the window's share of the pixels, the
-    matching per pair over the window's share of the features squared
-    (each pair compares every feature of one image with the other's), for
-    the pairs the full run matches; shared by ``opts.jobs`` processes.
+    matching per pair over the window's share of the features (COLMAP's
+    CPU matcher searches an index, about linear in the features), for the
+    pairs the full run matches; shared by ``opts.jobs`` processes.
     Mapping is not in it (the sample is not mapped).  None where a
     candidate's sample record is missing."""
     s = tuned["sample"]
     w = float(s.get("window", 1.0)) ** 2
     k, pairs = max(len(s["images"]), 1), max(s["pairs"], 1)
     sfm = opts.sfm
-    if names <= R.EXHAUSTIVE_UP_TO and sfm.matcher in ("auto", "exhaustive"):
+    if sfm.matcher == "exhaustive" or (sfm.matcher == "auto" and names <= R.EXHAUSTIVE_UP_TO):
         full_pairs = names * (names - 1) / 2
     else:
         full_pairs = names * (sfm.sequential_overlap if sfm.matcher == "sequential" else sfm.neighbours)
     total = 0.0
     for c in cands:
         st = Workspace(ws.tune).variant(c["name"]).stages()
-        try:  # a record edited by hand, or of another kind: no estimate rather than a wrong one
-            secs = {k_: float(st[k_]["seconds"]) if k_ in st else 0.0 for k_ in ("enhance", "extract", "match")}
-        except (KeyError, TypeError, ValueError):
-            return None
-        if "extract" not in st or "match" not in st or not all(map(math.isfinite, secs.values())):
-            return None
+        if not all(isinstance(st.get(k_), dict) and _seconds(st[k_]) == st[k_].get("seconds")
+                   for k_ in ("extract", "match")):
+            return None  # a record edited by hand, or of another kind: no estimate rather than a wrong one
+        secs = {k_: _seconds(st.get(k_)) for k_ in ("enhance", "extract", "match")}
         total += (secs["enhance"] / k * names + secs["extract"] / k / w * names
-                  + secs["match"] / pairs / (w * w) * full_pairs)
+                  + secs["match"] / pairs / w * full_pairs)
     return total / pool_size(opts.jobs, len(cands))
 
 

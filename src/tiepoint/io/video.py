@@ -52,6 +52,14 @@ def _open(video: Path) -> cv2.VideoCapture:
     return cap
 
 
+def frame_prefix(text: str) -> str:
+    """A prefix of frame names that keeps them in the output folder: a
+    plain name, not hidden (ValueError otherwise)."""
+    if not text or "/" in text or "\\" in text or text.startswith(".") or any(ord(c) < 32 for c in text):
+        raise ValueError(f"a frame prefix must be a plain name (no folder, not hidden), not {text!r}")
+    return text
+
+
 @dataclass
 class FrameOptions:
     """Which frames of a video ``tiepoint frames`` writes, and how."""
@@ -63,7 +71,7 @@ class FrameOptions:
     blur_ratio: float = option(0.5, "drop a frame below this fraction of its neighbours' median sharpness",
                                valid=POSITIVE)
     quality: int = option(95, "JPEG quality, 1-100", valid=Range(1, 100))
-    prefix: str = option("frame", "file name prefix")
+    prefix: str = option("frame", "file name prefix (a plain name: no folder, not hidden)", parse=frame_prefix)
     overwrite: bool = option(False, "replace files in the output folder that Tiepoint did not write (without it "
                              "such a file is never replaced: the run is refused, naming it)")
 
@@ -82,7 +90,7 @@ def _written(out_dir: Path) -> dict[str, str | None]:
         frames = doc.get("frames") if isinstance(doc, dict) else None
         return {k: v for k, v in frames.items() if isinstance(k, str) and (v is None or isinstance(v, str))} \
             if isinstance(frames, dict) else {}
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return {}
 
 
@@ -94,8 +102,8 @@ def _refuse_foreign(out_dir: Path, names: list[str], record: dict[str, str | Non
     foreign = []
     for n in names:
         p = out_dir / n
-        if p.is_symlink() or (p.exists() and (n not in record or (record[n] is not None and (
-                not p.is_file() or sha256_file(p) != record[n])))):
+        if p.is_symlink() or (p.exists() and (not p.is_file() or n not in record or (
+                record[n] is not None and sha256_file(p) != record[n]))):
             foreign.append(n)
     if foreign:
         more = f" (and {len(foreign) - 1} more)" if len(foreign) > 1 else ""
@@ -113,6 +121,10 @@ def extract_frames(video: str | Path, out_dir: str | Path, every: int | None = N
     ``overwrite``: the run is refused before it writes, naming it; one run
     at a time per folder."""
     video, out_dir = Path(video), Path(out_dir)
+    frame_prefix(prefix)
+    record_file = out_dir / FRAMES_RECORD
+    if record_file.is_symlink() or (record_file.exists() and not record_file.is_file()):
+        raise VideoError(f"{record_file}: not a file this command wrote; move it away")
     cap = _open(video)
     rate = cap.get(cv2.CAP_PROP_FPS) or 0.0
     count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)

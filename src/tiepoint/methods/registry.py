@@ -29,7 +29,10 @@ class Range:
     high_open: bool = False
 
     def __contains__(self, v: Any) -> bool:
-        if not math.isfinite(v):
+        try:
+            if not math.isfinite(v):
+                return False
+        except OverflowError:  # an integer too large for a float: outside any range
             return False
         if self.low is not None and (v <= self.low if self.low_open else v < self.low):
             return False
@@ -79,8 +82,12 @@ class Param:
         if self.choices and out not in self.choices:
             raise ValueError(f"parameter {self.name!r} must be one of {', '.join(self.choices)}, got {out!r}")
         if self.valid is not None and out not in self.valid:
-            rule = self.valid if math.isfinite(out) else f"finite and {self.valid}"
-            raise ValueError(f"parameter {self.name!r} must be {rule}, got {out!r}")
+            try:
+                rule = self.valid if math.isfinite(out) else f"finite and {self.valid}"
+            except OverflowError:  # an integer past any float
+                rule = self.valid
+            got = repr(out) if len(repr(out)) <= 24 else f"{repr(out)[:12]}... ({len(repr(out))} digits)"
+            raise ValueError(f"parameter {self.name!r} must be {rule}, got {got}")
         return out
 
     def todict(self) -> dict[str, Any]:

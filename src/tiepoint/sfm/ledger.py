@@ -13,6 +13,7 @@ skipped), so a resumed run can say what it really did.
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,13 +40,20 @@ class Ledger:
     def stages(self) -> dict[str, Any]:
         try:
             doc = json.loads(self._stages_file.read_text())
-        except (FileNotFoundError, ValueError):
+        except (FileNotFoundError, ValueError, RecursionError):  # absent, not JSON, or nested past reason
             return {}
         return doc if isinstance(doc, dict) else {}
 
     def done(self, stage: str, key: str) -> dict[str, Any] | None:
+        """The record of ``stage`` where it holds fingerprint ``key`` and a
+        time that is a number (a record edited by hand into another shape
+        is not one: the stage is done again)."""
         rec = self.stages().get(stage)
-        return rec if isinstance(rec, dict) and rec.get("fingerprint") == key else None
+        if not isinstance(rec, dict) or rec.get("fingerprint") != key:
+            return None
+        seconds = rec.get("seconds", 0.0)
+        ok = type(seconds) in (int, float) and math.isfinite(seconds) and seconds >= 0
+        return rec if ok else None
 
     def record(self, stage: str, key: str, **info: Any) -> dict[str, Any]:
         self.root.mkdir(parents=True, exist_ok=True)
@@ -78,8 +86,10 @@ class StageRun:
 
     @property
     def seconds(self) -> float:
-        """What the stage cost when it was done (this run or an earlier one)."""
-        return float(self.record.get("seconds", 0.0))
+        """What the stage cost when it was done (this run or an earlier one;
+        0 where the record holds no time)."""
+        v = self.record.get("seconds", 0.0)
+        return float(v) if type(v) in (int, float) and math.isfinite(v) and v >= 0 else 0.0
 
 
 def run_stage(ledger: Ledger, name: str, key: str, check: Callable[[dict], str | None],

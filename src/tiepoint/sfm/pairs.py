@@ -94,6 +94,10 @@ def spatial(positions: dict[str, np.ndarray], neighbours: int = 10, max_distance
     return sorted(out)
 
 
+#: the fewest descriptors a vocabulary tree is trained on (its coarsest has 64 words)
+MIN_DESCRIPTORS = 64
+
+
 def appearance_pairs(database: Path, tree: Path, count: int = 10, seed: int = 0,
                      max_train: int = 200_000) -> dict[Pair, int]:
     """Each image's verified neighbours in a COLMAP database of (cheap)
@@ -111,6 +115,9 @@ def appearance_pairs(database: Path, tree: Path, count: int = 10, seed: int = 0,
         db.clear_two_view_geometries()
     finally:
         db.close()
+    if len(train) < MIN_DESCRIPTORS:
+        raise ValueError(f"{len(images)} images hold {len(train)} features in all at low resolution, too few to "
+                         f"tell which look alike (at least {MIN_DESCRIPTORS}): are they blank, or tiny?")
     if len(train) > max_train:
         train = train[np.sort(np.random.default_rng(seed).choice(len(train), max_train, replace=False))]
     # about 50 descriptors a word, 2^6 to 2^14 words: a small set gets coarse words, not empty ones

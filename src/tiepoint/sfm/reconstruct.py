@@ -281,7 +281,7 @@ def extract_window(path: Path, opts: SfmOptions) -> tuple[np.ndarray, np.ndarray
     grey = np.asarray(bitmap.to_array())
     sx, sy = w / grey.shape[1], h / grey.shape[0]
     gh, gw = grey.shape
-    ww, wh = max(16, round(gw * opts.window)), max(16, round(gh * opts.window))
+    ww, wh = min(gw, max(16, round(gw * opts.window))), min(gh, max(16, round(gh * opts.window)))
     x0, y0 = (gw - ww) // 2, (gh - wh) // 2
     cap = max(1, round(opts.max_features * (ww * wh) / (gw * gh)))
     sift = _window_sift(opts, cap)
@@ -290,7 +290,8 @@ def extract_window(path: Path, opts: SfmOptions) -> tuple[np.ndarray, np.ndarray
     scale, angle = kp[:, 2], kp[:, 3]
     c, s_ = np.cos(angle) * scale, np.sin(angle) * scale
     # COLMAP scales a shrunk image's keypoints back to the image's own pixels, its affine shape too
-    keypoints = np.stack([(kp[:, 0] + x0) * sx, (kp[:, 1] + y0) * sy, c * sx, -s_ * sx, s_ * sy, c * sy], 1)
+    # (FeatureKeypoint::Rescale: a11 and a21 by the x factor, a12 and a22 by the y factor)
+    keypoints = np.stack([(kp[:, 0] + x0) * sx, (kp[:, 1] + y0) * sy, c * sx, -s_ * sy, s_ * sx, c * sy], 1)
     return keypoints.astype(np.float32), np.minimum(np.round(512.0 * desc), 255).astype(np.uint8)
 
 
@@ -302,6 +303,8 @@ def _window_sift(opts: SfmOptions, cap: int) -> Any:
     import warnings
 
     key = (opts.max_image_size, opts.peak_threshold, opts.first_octave, opts.dsp, cap)
+    if key not in _SIFTS and len(_SIFTS) >= 16:  # a set of many sizes: not one extractor per size for ever
+        _SIFTS.clear()
     if key not in _SIFTS:
         with warnings.catch_warnings():  # pycolmap 4.2 calls it deprecated; its replacement takes no arrays
             warnings.simplefilter("ignore", DeprecationWarning)
