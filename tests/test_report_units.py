@@ -393,9 +393,9 @@ def test_control_that_disagrees_with_its_prior_is_warned_of_in_both_outputs(tmp_
 def test_the_tune_ranking_is_one_table_in_the_report_tables_md_and_the_command_line(tmp_path):
     tuned = {"choice": {"name": "clahe", "pipeline": "clahe", "peak_threshold": 0.0066666667},
              "ranking": [{"name": "clahe", "pipeline": "clahe", "peak_threshold": 0.0066666667, "connected": 12,
-                          "tracks3": 187.46, "score": 0.875, "keypoints": 20500, "passes": True},
+                          "tracks": 187.46, "tracks3": 40.5, "score": 0.875, "keypoints": 20500, "passes": True},
                          {"name": "original", "pipeline": "", "peak_threshold": 0.0066666667, "connected": 5,
-                          "tracks3": 40.0, "score": 0.25, "keypoints": 9000, "passes": False}],
+                          "tracks": 40.0, "tracks3": 5.0, "score": 0.25, "keypoints": 9000, "passes": False}],
              "sample": {"how": "gps", "images": [f"IMG_{i:04d}.jpg" for i in range(12)],
                         "patches": [["IMG_0000.jpg"]] * 2, "pairs": 34, "of": 41}, "seconds": 118.6, "version": 7}
     check = {"choice": "clahe", "best": "clahe", "full_order": ["clahe", "original"], "spearman": 1.0,
@@ -404,14 +404,14 @@ def test_the_tune_ranking_is_one_table_in_the_report_tables_md_and_the_command_l
     text = _text(Path(build_report(_write(tmp_path, doc))).parent)
     md = results.tables_markdown(doc)
     heads = ["Tune rank", "Candidate", "SIFT threshold", "Sample: joined", "Sample: keypoints",
-             "Sample: tracks (3+ images)", "Score", "Full run: rank"]
+             "Sample: tracks", "Score", "Full run: rank"]
     assert "<tr>" + "".join(f"<th>{h}</th>" for h in heads) + "</tr>" in text
     assert "| " + " | ".join(heads) + " |" in md
     assert "| 1 | clahe | 0.0066667 | 12 | 20,500 | 187.5 | 0.875 | 1 |" in md
     assert '<th>clahe</th><td class=\'n\' data-value="0.0066666667">0.0066667</td>' in text
     said = ("Sample: 12 of 41 images (gps: 2 patches of overlapping images, 34 pairs), 119 s. Ranked: those whose "
-            "verified matches join")
-    assert said in md and said in text
+            "verified matches join at least 50 % of the sample images the best one's join (per patch), by the tracks")
+    assert said in md and html.escape(said) in text
     verdict = ("Choice: clahe; best of the full runs: clahe; the choice came 1 of 2 in full; rank correlation "
                "(Spearman) of the full runs with the tune's order: 1.00.")
     assert verdict in md and html.escape(verdict) in text
@@ -425,7 +425,7 @@ def test_the_tune_ranking_is_one_table_in_the_report_tables_md_and_the_command_l
         broken["sample"][key] = bad
         with pytest.raises(ReportError, match=rf"tune\.sample\.{key}: "):
             build_report(_write(tmp_path, _doc(tmp_path, tune=broken, tune_check=check)))
-    for key, bad in (("connected", -1), ("tracks3", "many"), ("passes", "no")):
+    for key, bad in (("connected", -1), ("tracks", "many"), ("passes", "no")):
         broken = json.loads(json.dumps(tuned))
         broken["ranking"][1][key] = bad
         with pytest.raises(ReportError, match=rf"tune\.ranking\[1\]\.{key}"):

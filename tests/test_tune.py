@@ -13,7 +13,8 @@ import pycolmap
 import pytest
 
 from tiepoint.experiment.tune import (Candidate, NoAnswer, Sample, answered, choose_sample, first_round,
-                                      full_candidates, rank, sample_image_size, second_round, spearman)
+                                      detector_round, full_candidates, rank, sample_image_size, second_round,
+                                      spearman)
 from tiepoint.sfm import pairs as P
 
 pycolmap.logging.minloglevel = 2
@@ -88,12 +89,12 @@ def test_small_sets_are_sampled_whole():
 
 
 def test_rank_gates_on_the_joined_images_then_orders_by_tracks():
-    rows = [{"name": "a", "connected": 10, "tracks3": 50.0, "keypoints": 900},
-            {"name": "b", "connected": 12, "tracks3": 30.0, "keypoints": 2000},  # the most keypoints that pass
-            {"name": "c", "connected": 12, "tracks3": 40.0, "keypoints": 400},
-            {"name": "d", "connected": 0, "tracks3": 0.0, "keypoints": 0},
-            {"name": "e", "connected": 5, "tracks3": 99.0, "keypoints": 5000},  # 5 < 0.5 x 12: fails the gate
-            {"name": "f", "connected": 6, "tracks3": 10.0, "keypoints": 100}]  # half: passes
+    rows = [{"name": "a", "connected": 10, "tracks": 50.0, "keypoints": 900},
+            {"name": "b", "connected": 12, "tracks": 30.0, "keypoints": 2000},  # the most keypoints that pass
+            {"name": "c", "connected": 12, "tracks": 40.0, "keypoints": 400},
+            {"name": "d", "connected": 0, "tracks": 0.0, "keypoints": 0},
+            {"name": "e", "connected": 5, "tracks": 99.0, "keypoints": 5000},  # 5 < 0.5 x 12: fails the gate
+            {"name": "f", "connected": 6, "tracks": 10.0, "keypoints": 100}]  # half: passes
     ranked = rank(rows)
     assert [r["name"] for r in ranked] == ["a", "c", "b", "f", "e", "d"]  # by keypoints it would be b, a, c
     assert [r["passes"] for r in ranked] == [True, True, True, True, False, False]
@@ -102,11 +103,11 @@ def test_rank_gates_on_the_joined_images_then_orders_by_tracks():
     assert ranked[0]["score"] == pytest.approx((1 + 50 / 99) / 2)  # by hand: 0.7525
     assert ranked[1]["score"] == pytest.approx((1 + 40 / 99) / 2)
     assert ranked[4]["score"] == pytest.approx(0.5)  # the most tracks, but its matches do not hold together
-    tie = rank([{"name": n, "connected": 5, "tracks3": 10.0, "keypoints": 10} for n in "xy"])
+    tie = rank([{"name": n, "connected": 5, "tracks": 10.0, "keypoints": 10} for n in "xy"])
     assert [r["name"] for r in tie] == ["x", "y"]  # ties keep the candidates' order
-    tie = rank([{"name": n, "connected": 5, "tracks3": 10.0, "keypoints": k} for n, k in (("x", 10), ("y", 11))])
+    tie = rank([{"name": n, "connected": 5, "tracks": 10.0, "keypoints": k} for n, k in (("x", 10), ("y", 11))])
     assert [r["name"] for r in tie] == ["y", "x"]  # equal tracks: the more keypoints first
-    few = rank([{"name": "x", "connected": 2, "tracks3": 10.0, "keypoints": 1}])
+    few = rank([{"name": "x", "connected": 2, "tracks": 10.0, "keypoints": 1}])
     assert few[0]["passes"] is False  # two images joined are not a reconstruction: the gate wants 3
 
 
@@ -114,8 +115,8 @@ def test_noise_keypoints_lose_to_tracks():
     """The failure the rule replaces (issue 26): on a night scene the
     candidate that amplifies noise most detects the most keypoints and
     matches least.  Keypoints put it first; tracks put it last."""
-    rows = [{"name": "noisy", "connected": 12, "tracks3": 8.0, "keypoints": 9333},
-            {"name": "clean", "connected": 12, "tracks3": 24.0, "keypoints": 3100}]
+    rows = [{"name": "noisy", "connected": 12, "tracks": 8.0, "keypoints": 9333},
+            {"name": "clean", "connected": 12, "tracks": 24.0, "keypoints": 3100}]
     assert [r["name"] for r in rank(rows)] == ["clean", "noisy"]
 
 
@@ -160,7 +161,7 @@ def test_the_report_shows_a_tunes_warnings():
     assert "<script>" not in page and page.count("Warning") == 1  # escaped; what is not text is left out
 
 
-def test_candidates_and_the_refine_round():
+def test_candidates_and_the_refine_rounds():
     first = first_round()
     names = [c.name for c in first]
     assert names[:4] == ["original", "sift-0.004", "sift-0.002", "sift-0.001"]
@@ -168,23 +169,26 @@ def test_candidates_and_the_refine_round():
     wide = first_round("wide")
     assert len(wide) > len(first) + 5 and len({(c.pipeline, c.peak_threshold) for c in wide}) == len(wide)
     base = first[0].peak_threshold
-    ranked = [{"name": "amce", "pipeline": "p-amce", "peak_threshold": base},
-              {"name": "sift-0.001", "pipeline": "", "peak_threshold": 0.001},
-              {"name": "clahe", "pipeline": "p-clahe", "peak_threshold": base},
-              {"name": "original", "pipeline": "", "peak_threshold": base}]
-    extra = second_round(ranked, first, base)
-    by = {c.name: c for c in extra}
-    assert [c.name for c in extra][:3] == ["amce+sift-0.001", "amce+dsp", "amce+sift-0.001+dsp"]
-    assert by["amce+sift-0.001+dsp"] == Candidate("amce+sift-0.001+dsp", "p-amce", 0.001, (("dsp", True),))
-    assert by["sift-0.001+dsp"] == Candidate("sift-0.001+dsp", "", 0.001, (("dsp", True),))  # the control's too
-    assert {"clahe+sift-0.001", "clahe+dsp", "clahe+sift-0.001+dsp", "amce-clahe-first", "clahe-clip2"} <= set(by)
-    assert not any("half" in n for n in by)  # small images: not tried (it lost there)
-    large = {c.name: c for c in second_round(ranked, first, base, size=1600)}
-    assert large["amce+half"].detector == (("max_image_size", 800),)
-    # where the original's own threshold beats the sweep: no lowered threshold, DSP-SIFT still
+    ranked = [{"name": "amce", "pipeline": "p-amce", "peak_threshold": base, "passes": True},
+              {"name": "sift-0.001", "pipeline": "", "peak_threshold": 0.001, "passes": True},
+              {"name": "clahe", "pipeline": "p-clahe", "peak_threshold": base, "passes": True},
+              {"name": "original", "pipeline": "", "peak_threshold": base, "passes": False}]
+    extra = [c.name for c in second_round(ranked, first, base)]
+    assert extra[0] == "amce+sift-0.001" and "amce-clahe-first" in extra and "clahe+sift-0.001" in extra
+    assert "clahe-clip2" in extra and not any("dsp" in n for n in extra)
+    # where the original's own threshold beats the sweep: no lowered threshold
     flat = [ranked[3], ranked[0], ranked[2], ranked[1]]
-    names = [c.name for c in second_round(flat, first, base)]
-    assert "original+dsp" in names and not any("+sift-" in n for n in names)
+    assert not any("+sift-" in c.name for c in second_round(flat, first, base))
+    # the detector round: DSP-SIFT for the best two and the best without an enhancement, each at its threshold
+    det = detector_round(ranked, first)
+    assert [c.name for c in det] == ["amce+dsp", "sift-0.001+dsp"]  # the control is the second best here
+    assert det[1] == Candidate("sift-0.001+dsp", "", 0.001, (("dsp", True),))
+    three = detector_round([ranked[0], ranked[2], ranked[1]], first)
+    assert [c.name for c in three] == ["amce+dsp", "clahe+dsp", "sift-0.001+dsp"]
+    assert not detector_round([{**ranked[3]}], first)  # a candidate that fails the gate gets none
+    assert not any("half" in c.name for c in det)  # small images: not read at half size (it lost there)
+    large = {c.name: c for c in detector_round(ranked, first, size=1600)}
+    assert large["amce+half"].detector == (("max_image_size", 800),)
     with pytest.raises(ValueError, match="unknown method"):
         first_round(methods=["sharpen"])
 
@@ -250,7 +254,7 @@ def test_tune_ranks_a_survey_where_the_answer_is_known(survey, tmp_path):
     assert order[0] == "clahe" and order[-1] == "dim" and order.index("clahe") < order.index("original")
     assert doc["choice"]["name"] == "clahe" and doc["choice"]["pipeline"].startswith("clahe")
     assert doc["ranking"][-1]["connected"] < 3 and doc["ranking"][-1]["passes"] is False
-    assert doc["ranking"][0]["connected"] >= 4 and doc["ranking"][0]["tracks3"] > doc["ranking"][-1]["tracks3"]
+    assert doc["ranking"][0]["connected"] >= 4 and doc["ranking"][0]["tracks"] > doc["ranking"][-1]["tracks"]
     assert len(doc["sample"]["images"]) == 8 and doc["sample"]["of"] == 12 and doc["seconds"] > 0
     assert doc["warnings"] == []  # a few hundred keypoints per image, far from --max-features
     assert "choice: clahe" in r.stderr and "SIFT peak threshold" in r.stderr
@@ -258,7 +262,7 @@ def test_tune_ranks_a_survey_where_the_answer_is_known(survey, tmp_path):
     two = subprocess.run(_tune(survey.dark, tmp_path / "two", "--json", "--jobs", "2"), capture_output=True,
                          text=True, timeout=900)
     assert two.returncode == 0, two.stderr
-    measures = lambda d: [{k: x[k] for k in ("name", "connected", "tracks3", "keypoints", "score")}
+    measures = lambda d: [{k: x[k] for k in ("name", "connected", "tracks", "keypoints", "score")}
                           for x in d["ranking"]]
     assert measures(json.loads(two.stdout)) == measures(doc)
     again = subprocess.run(_tune(survey.dark, tmp_path / "ws", "--json"), capture_output=True, text=True,
@@ -354,7 +358,7 @@ def test_a_sample_process_killed_ends_the_tune_in_one_line_and_it_resumes(survey
     assert again.returncode == 0, again.stderr
     clean = subprocess.run(_tune(survey.dark, tmp_path / "clean", "--json"), capture_output=True, text=True,
                            timeout=900)
-    pick = lambda r: [(x["name"], x["connected"], x["tracks3"]) for x in json.loads(r.stdout)["ranking"]]
+    pick = lambda r: [(x["name"], x["connected"], x["tracks"]) for x in json.loads(r.stdout)["ranking"]]
     assert pick(again) == pick(clean)
 
 
@@ -378,8 +382,8 @@ def test_killed_tune_resumes_to_the_same_ranking(survey, tmp_path):
         assert json.loads((ws / "tune" / "variants" / name / "stages.json").read_text())["match"] == rec
     clean = subprocess.run(_tune(survey.dark, tmp_path / "clean", "--json"), capture_output=True, text=True,
                            timeout=900)
-    assert [(x["name"], x["connected"], x["tracks3"]) for x in doc["ranking"]] == \
-        [(x["name"], x["connected"], x["tracks3"]) for x in json.loads(clean.stdout)["ranking"]]
+    assert [(x["name"], x["connected"], x["tracks"]) for x in doc["ranking"]] == \
+        [(x["name"], x["connected"], x["tracks"]) for x in json.loads(clean.stdout)["ranking"]]
 
 
 @pytest.mark.slow

@@ -376,8 +376,8 @@ def tables_markdown(doc: dict[str, Any]) -> str:
 TUNE_GATE = 0.5
 #: how ``tune`` ranks, in words, for every table and page that shows a ranking
 TUNE_RANKED_BY = (f"those whose verified matches join at least {100 * TUNE_GATE:.0f} % of the sample images the best "
-                  "one's join (per patch), by the tracks of three images or more their verified matches chain per "
-                  "sample image, then the rest")
+                  "one's join (per patch), by the tracks their verified matches chain per sample image (features "
+                  "matched across images: the candidates for 3D points), then the rest")
 #: how tunes before TUNE_VERSION 7 ranked (a workspace made then still reads)
 TUNE_RANKED_BY_6 = (f"those that register at least {100 * TUNE_GATE:.0f} % of the images the best one registers in "
                     "the sample, by the keypoints they detect per sample image, then the rest")
@@ -400,7 +400,7 @@ class TuneColumn(NamedTuple):
 
 #: the columns of a tune ranking after its rank and candidate, for the command line, tables.md and the report
 TUNE_COLUMNS = (TuneColumn("SIFT threshold", "peak_threshold", None), TuneColumn("Sample: joined", "connected"),
-                TuneColumn("Sample: keypoints", "keypoints"), TuneColumn("Sample: tracks (3+ images)", "tracks3", 1),
+                TuneColumn("Sample: keypoints", "keypoints"), TuneColumn("Sample: tracks", "tracks", 1),
                 TuneColumn("Score", "score", 3))
 
 

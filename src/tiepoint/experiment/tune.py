@@ -22,15 +22,16 @@ sample, instead of reconstructing every candidate in full.
    (:func:`~tiepoint.sfm.reconstruct.extract_window`), which costs a
    quarter.  A candidate whose verified matches join less than half the
    images the best one's join (per patch) loses; the rest are ranked by
-   the tracks of three images or more their verified matches chain per
-   sample image (:func:`rank`).  Nothing is mapped: a sample's small
-   models vary from seed to seed, its verified matches do not.
+   the tracks their verified matches chain per sample image, features
+   matched across images (:func:`rank`).  Nothing is mapped: a sample's
+   small models vary from seed to seed, its verified matches much less.
 4. **Refine.** The best two enhancements are tried again with the best
-   lowered threshold of the sweep, with DSP-SIFT and with both, the
-   sweep's best with DSP-SIFT, the two enhancements' parameter neighbours
+   lowered threshold of the sweep and with their parameter neighbours
    (CLAHE's clip, the proposed method without its bilateral filter, AMCE's
-   other order), and for images read at 1,000 px or more the leader read
-   at half size (:func:`second_round`); everything is ranked together.
+   other order) (:func:`second_round`); then DSP-SIFT for the best two
+   candidates and for the best without an enhancement, and for images read
+   at 1,000 px or more the leader read at half size
+   (:func:`detector_round`); everything is ranked together.
 
 What the score predicts is the sparse result of the full run with the same
 options: registered images and 3D points.  It does not predict dense
@@ -179,15 +180,10 @@ DSP = (("dsp", True),)
 LARGE = R.OCTAVE_ZERO_FROM
 
 
-def second_round(ranked: list[dict[str, Any]], have: list[Candidate], base: float,
-                 size: int = 0) -> list[Candidate]:
+def second_round(ranked: list[dict[str, Any]], have: list[Candidate], base: float) -> list[Candidate]:
     """The refine round: the best two enhancements with the best lowered
     threshold of the sweep (where a lowered threshold beat the original),
-    with DSP-SIFT, and with both; the sweep's best (the original's
-    threshold included) with DSP-SIFT, so that the control stays the best
-    the originals can do; the two enhancements' parameter neighbours; and
-    where the images are read at :data:`LARGE` px or more, the leader with
-    the first octave 0 and at half the ``size``."""
+    and their parameter neighbours."""
     plain = [r for r in ranked if not r.get("detector")]
     enhanced = [r for r in plain if r["pipeline"] and r["peak_threshold"] == base][:2]
     sweep = [r for r in plain if not r["pipeline"]]
@@ -196,22 +192,38 @@ def second_round(ranked: list[dict[str, Any]], have: list[Candidate], base: floa
     for r in enhanced:
         if best_t is not None:
             out.append(Candidate(f"{r['name']}+sift-{best_t:g}", r["pipeline"], best_t))
-        out.append(Candidate(f"{r['name']}+dsp", r["pipeline"], base, DSP))
-        if best_t is not None:
-            out.append(Candidate(f"{r['name']}+sift-{best_t:g}+dsp", r["pipeline"], best_t, DSP))
-    if sweep:
-        out.append(Candidate(f"{sweep[0]['name']}+dsp", "", sweep[0]["peak_threshold"], DSP))
-    for r in enhanced:
         for name, text in NEIGHBOURS.get(r["name"], []):
             out.append(Candidate(name, str(resolve(text)), base))
+    return _new(out, have)
+
+
+def detector_round(ranked: list[dict[str, Any]], have: list[Candidate], size: int = 0) -> list[Candidate]:
+    """The detector round: DSP-SIFT for the best two candidates so far and
+    for the best without an enhancement (so that the control stays the best
+    the originals can do), each with its own threshold; and where the
+    images are read at :data:`LARGE` px or more, the leader read at half
+    the ``size``.  DSP-SIFT costs several times a plain extraction (its
+    descriptors pooled over ten scales), so it is tried where it can win,
+    not on every candidate: on the night sets the enhancement and threshold
+    it is given matter less than DSP-SIFT itself (docs/tune.md)."""
+    passing = [r for r in ranked if r.get("passes") is not False and not r.get("detector")]
+    control = next((r for r in passing if not r["pipeline"]), None)
+    out = []
+    for r in passing[:2] + ([control] if control is not None else []):
+        out.append(Candidate(f"{r['name']}+dsp", r["pipeline"], r["peak_threshold"], DSP))
     if size >= LARGE and ranked:
         lead = ranked[0]
         det = dict(lead.get("detector") or {})
         out.append(Candidate(f"{lead['name']}+half", lead["pipeline"], lead["peak_threshold"],
                              tuple(sorted({**det, "max_image_size": size // 2}.items()))))
+    return _new(out, have)
+
+
+def _new(cands: list[Candidate], have: list[Candidate]) -> list[Candidate]:
+    """``cands`` once each, without those already run (by what they make, or by name)."""
     known = {c.key for c in have}
     names = {c.name for c in have}
-    return [c for c in _unique(out) if c.key not in known and c.name not in names]
+    return [c for c in _unique(cands) if c.key not in known and c.name not in names]
 
 
 # ------------------------------------------------------------------ sample
@@ -322,8 +334,9 @@ def measure(ws: Workspace, name: str, sample: Sample) -> dict[str, Any]:
     """A candidate's measures on the sample, from its features and verified
     matches alone (no mapping: the same for every seed): per sample image
     the keypoints (:func:`sample_keypoints`), the *tracks* its verified
-    matches chain across three images or more (``tracks3``, the score), in
-    two or more (``tracks``), the inlier matches and the features matched;
+    matches chain, features joined by verified matches across two images or
+    more (``tracks``, the score: the candidates for 3D points), across three
+    or more (``tracks3``), the inlier matches and the features matched;
     the verified pairs; and ``connected``, the images its verified pairs
     join into one piece in each patch (:func:`~tiepoint.sfm.reconstruct.match_stats`),
     at most what a mapping of the patch could register."""
@@ -374,24 +387,27 @@ GATE = TUNE_GATE  # a candidate's verified matches must join this share of the i
 def rank(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Rows best first: the candidates whose verified matches join at least
     :data:`GATE` of the sample images the best one's join (``connected``,
-    per patch) and at least 3, by ``tracks3`` (the tracks of three images
-    or more their verified matches chain, per sample image), then the rest
-    the same way; equal tracks go by keypoints, then the candidates'
-    order.  Each row gets ``passes`` (the gate) and its ``score``,
-    ``(passes + strength) / 2`` with ``strength`` its tracks over the most
-    any candidate has, which orders the same way in one number in [0, 1].
+    per patch) and at least 3, by ``tracks`` (the features their verified
+    matches chain across images, per sample image: the candidates for 3D
+    points), then the rest the same way; equal tracks go by keypoints, then
+    the candidates' order.  Each row gets ``passes`` (the gate) and its
+    ``score``, ``(passes + strength) / 2`` with ``strength`` its tracks over
+    the most any candidate has, which orders the same way in one number in
+    [0, 1].
 
-    Why tracks behind a view-graph gate (docs/tune.md, "Why this score"):
-    on noisy images every detector finds keypoints on the noise, and they
-    match nothing, so a count of keypoints rewards the candidate that
-    amplifies noise most; a track seen in three images has survived
-    geometric verification twice and is what a mapper triangulates.  They
-    come from the features and verified matches alone, the same for every
-    mapping seed, while a sample's small models are seed-noisy (on a night
-    scene a candidate registered 4 of 12 sample images and every image of
-    the 25 in full)."""
+    Why tracks behind a view-graph gate (docs/tune.md, "A score that sees
+    noise"): on noisy images every detector finds keypoints on the noise,
+    and they match nothing, so a count of keypoints rewards the candidate
+    that amplifies noise most; a track has survived geometric verification
+    and is what a mapper triangulates.  They come from the features and
+    verified matches alone, not from a mapping, while a sample's small
+    models are seed-noisy (on a night scene a candidate registered 4 of 12
+    sample images and every image of the 25 in full).  Tracks of three
+    images or more (``tracks3``), the first choice, ranked as well at the
+    sample's full frames but not in its window, where fewer triples of
+    images share the window than pairs."""
     best = max((int(r["connected"]) for r in rows), default=0)
-    strength = [float(r["tracks3"]) for r in rows]
+    strength = [float(r["tracks"]) for r in rows]
     top = max(strength, default=0)
     for r, x in zip(rows, strength):
         r["passes"] = bool(r["connected"] >= GATE * best and r["connected"] >= 3)
@@ -451,8 +467,8 @@ class TuneOptions:
                            "with the feature cap scaled by its area: the images at the full run's scale and noise "
                            "at a quarter of the cost (1: the whole image)", flag="--sample-window", kind=float,
                            valid=Range(0.1, 1.0))
-    refine: bool = option(True, "skip the second round (the best enhancements with a lowered threshold, with "
-                          "DSP-SIFT and with their parameter neighbours)", off="--no-refine")  # the second round
+    refine: bool = option(True, "skip the refine rounds (the best enhancements with a lowered threshold and their "
+                          "parameter neighbours, then DSP-SIFT for the best)", off="--no-refine")
     #: candidates besides the original that compare --auto runs in full (its --top)
     top: int = option(2, "candidates besides the original that compare --auto reconstructs in full",
                       valid=Range(1, 1000))
@@ -535,8 +551,9 @@ def draw_sample(probe: StageContext, ws: Workspace, opts: TuneOptions, log: Call
 
 def _rounds(runs: "SampleRuns", opts: TuneOptions, sample: Sample,
             size: int) -> tuple[list[dict[str, Any]], list[list[str]]]:
-    """The first round, then the refine round built on its order; the
-    ranking of every candidate and the names of each round's."""
+    """The first round, then the refine and detector rounds, each built on
+    the order before it; the ranking of every candidate and the names of
+    each round's."""
     base = opts.sfm.peak_threshold
     cands = first_round(opts.candidates, opts.methods, opts.pipelines, base)
     for c in cands:  # a folder of the sample's workspace that is a link is refused now, before any work
@@ -545,10 +562,11 @@ def _rounds(runs: "SampleRuns", opts: TuneOptions, sample: Sample,
     ranked = runs.add(cands)
     answered(ranked, sample)  # before a refine round built on an order that means nothing
     if opts.refine:
-        extra = second_round(ranked, cands, base, size)
-        if extra:
-            rounds.append([c.name for c in extra])
-            ranked = runs.add(extra)
+        for make in (lambda: second_round(ranked, runs.cands, base), lambda: detector_round(ranked, runs.cands, size)):
+            extra = make()
+            if extra:
+                rounds.append([c.name for c in extra])
+                ranked = runs.add(extra)
     return ranked, rounds
 
 

@@ -178,7 +178,8 @@ _DOC = _obj(
                         # behind registration (null where the candidate's sample was not mapped)
                         "ranking": _list(_obj({"name": _str, "pipeline": _str, "peak_threshold": _num},
                                               {"keypoints": _count, "score": _opt(_num), "passes": _opt(_bool),
-                                               "connected": _count, "tracks3": _count, "registered": _opt(_count),
+                                               "connected": _count, "tracks": _count, "tracks3": _count,
+                                               "registered": _opt(_count),
                                                "points3D": _opt(_count), "observations": _opt(_count),
                                                "mapped": _bool})),
                         "sample": _obj({"how": _str, "images": _list(_str), "patches": _list(_list(_str)),
