@@ -44,6 +44,18 @@ class ControlTarget:
 FREE = 1e6
 
 
+def copy_into(rec: pycolmap.Reconstruction, work: pycolmap.Reconstruction) -> None:
+    """The cameras, poses and points of ``work`` (an adjusted copy) into ``rec``."""
+    for cid, cam in rec.cameras.items():
+        cam.params = work.camera(cid).params
+    for fid, frame in rec.frames.items():
+        if frame.has_pose:
+            frame.rig_from_world = work.frame(fid).rig_from_world
+    for pid, p in rec.points3D.items():
+        p.xyz = work.point3D(pid).xyz
+    rec.update_point_3d_errors()
+
+
 def adjust(rec: pycolmap.Reconstruction, targets: list[ControlTarget], std_xy: float = 0.01,
            std_z: float | None = 0.1, refine_intrinsics: bool = True, threads: int = 1) -> dict:
     """Adjust ``rec`` (already near the control frame, e.g. after the
@@ -84,14 +96,7 @@ def adjust(rec: pycolmap.Reconstruction, targets: list[ControlTarget], std_xy: f
                                    [work.point3D(pid).xyz, sims[-1]])
         problem.set_parameter_block_constant(sims[-1])
     summary = ba.solve().ceres_summary
-    for cid, cam in rec.cameras.items():
-        cam.params = work.camera(cid).params
-    for fid, frame in rec.frames.items():
-        if frame.has_pose:
-            frame.rig_from_world = work.frame(fid).rig_from_world
-    for pid, p in rec.points3D.items():
-        p.xyz = work.point3D(pid).xyz
-    rec.update_point_3d_errors()
+    copy_into(rec, work)
     return {"iterations": int(summary.num_successful_steps + summary.num_unsuccessful_steps),
             "initial_cost": float(summary.initial_cost), "final_cost": float(summary.final_cost),
             "termination": summary.termination_type.name, "targets": [t.name for t in targets],

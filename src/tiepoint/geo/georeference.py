@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import pycolmap
 
-from .bundle import ControlTarget, adjust
+from .bundle import ControlTarget, adjust, copy_into
 from .gcp import GcpFile, Target
 
 
@@ -378,21 +378,9 @@ def _adjust_with_control(local: pycolmap.Reconstruction, targets: list[ControlTa
             settled = True
             break
         sx, sz = nx, nz
-    _copy_into(local, work)
+    copy_into(local, work)
     return solved, {"xy": sx, "z": None if z_free else sz, "estimated": not (fixed_xy and fixed_z),
                     "adjustments": len(history), "settled": settled, "history": history}
-
-
-def _copy_into(rec: pycolmap.Reconstruction, work: pycolmap.Reconstruction) -> None:
-    """The cameras, poses and points of ``work`` (an adjusted copy) into ``rec``."""
-    for cid, cam in rec.cameras.items():
-        cam.params = work.camera(cid).params
-    for fid, frame in rec.frames.items():
-        if frame.has_pose:
-            frame.rig_from_world = work.frame(fid).rig_from_world
-    for pid, p in rec.points3D.items():
-        p.xyz = work.point3D(pid).xyz
-    rec.update_point_3d_errors()
 
 
 def control_disagrees(rmse_xy: float, rmse_z: float, std_xy: float, std_z: float | None) -> str | None:

@@ -191,12 +191,17 @@ def write_part(path: str | os.PathLike, data: bytes) -> Path:
             f.flush()
             os.fsync(f.fileno())
     except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
+        _discard(tmp)
         raise
     return Path(tmp)
+
+
+def _discard(tmp: str | os.PathLike) -> None:
+    """A temporary file removed after a failed write (gone already: fine)."""
+    try:
+        os.unlink(tmp)
+    except OSError:
+        pass
 
 
 def write_atomic(path: str | os.PathLike, data: bytes) -> None:
@@ -206,10 +211,7 @@ def write_atomic(path: str | os.PathLike, data: bytes) -> None:
     try:
         os.replace(tmp, path)
     except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
+        _discard(tmp)
         raise
 
 
