@@ -232,7 +232,10 @@ def test_the_first_octave_follows_the_size_the_images_are_read_at():
 
 def test_an_images_features_do_not_depend_on_the_threads_that_extract_the_set(tmp_path):
     """The look extracts with every core: COLMAP's features of each image are
-    the same whether one thread or four extract the set."""
+    the same whether one thread or eight extract the set, and so are the
+    images' numbers (COLMAP numbers an image when a thread finishes it: the
+    tune killed and resumed on CI differed from a clean one, for the numbers
+    decide each pair's order in the matcher)."""
     from PIL import Image
 
     from tiepoint.sfm.reconstruct import SfmOptions, extract
@@ -242,18 +245,19 @@ def test_an_images_features_do_not_depend_on_the_threads_that_extract_the_set(tm
     folder.mkdir()
     base = np.clip(rng.normal(0, 1, (300, 500)).cumsum(0).cumsum(1), -1e9, 1e9)
     base = (255 * (base - base.min()) / (np.ptp(base) + 1e-9)).astype(np.uint8)
-    for i in range(6):
-        Image.fromarray(np.stack([base[:, 20 * i:20 * i + 320][:240]] * 3, -1)).save(folder / f"{i}.jpg")
+    for i in range(12):
+        Image.fromarray(np.stack([base[:, 15 * i:15 * i + 320][:240]] * 3, -1)).save(folder / f"{i:02d}.jpg")
     names = sorted(p.name for p in folder.iterdir())
     out = {}
-    for threads in (1, 4):
-        db = tmp_path / f"t{threads}.db"
-        extract(db, folder, names, SfmOptions(threads=threads, max_features=500))
+    for run, threads in enumerate((1, 8, 8, 8)):
+        db = tmp_path / f"t{run}.db"
+        extract(db, folder, names, SfmOptions(threads=threads, max_features=500, single_camera=False))
         d = pycolmap.Database.open(db)
         try:
-            out[threads] = {im.name: (np.asarray(d.read_keypoints(im.image_id)).tobytes(),
-                                      np.asarray(d.read_descriptors(im.image_id).data).tobytes())
-                            for im in d.read_all_images()}
+            out[run] = [(im.image_id, im.camera_id, im.name, np.asarray(d.read_keypoints(im.image_id)).tobytes(),
+                         np.asarray(d.read_descriptors(im.image_id).data).tobytes())
+                        for im in sorted(d.read_all_images(), key=lambda im: im.image_id)]
         finally:
             d.close()
-    assert out[1] == out[4] and len(out[1]) == 6
+    assert [x[2] for x in out[0]] == names
+    assert out[1] == out[0] and out[2] == out[0] and out[3] == out[0]

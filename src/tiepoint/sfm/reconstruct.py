@@ -243,10 +243,43 @@ def extract(database: Path, image_dir: Path, names: list[str], opts: SfmOptions,
     else:
         pycolmap.extract_features(part, image_dir, image_names=names, camera_mode=mode, reader_options=ro,
                                   extraction_options=eo, device=pycolmap.Device.cpu)
+        _in_name_order(part, image_dir, mode, ro)
     # the old database's write-ahead log (left by a run killed while it matched) would be replayed onto the
     # new file by SQLite, which cannot tell they belong to different databases: it goes first
     _remove_journals(database)
     part.replace(database)
+
+
+def _in_name_order(database: Path, image_dir: Path, camera_mode, reader: pycolmap.ImageReaderOptions) -> None:
+    """Renumber a database's images (and their cameras) in the order of
+    their names.  COLMAP's extraction numbers an image when one of its
+    threads has finished with it, so with more than one thread the numbers
+    change from run to run; the matcher takes each pair in the order of
+    their numbers, and the vocabulary tree and the mapper see the images in
+    that order, so the same images gave different models.  The features are
+    copied as they are; a database already in name order is left alone."""
+    from . import cvsift
+
+    db = pycolmap.Database.open(database)
+    try:
+        images = sorted(db.read_all_images(), key=lambda im: im.image_id)
+    finally:
+        db.close()
+    names = [im.name for im in images]
+    if names == sorted(names):
+        return
+    ids = {im.name: im.image_id for im in images}
+    ordered = database.with_name(database.stem + ".ordered" + database.suffix)
+    ordered.unlink(missing_ok=True)
+    _remove_journals(ordered)
+    src = pycolmap.Database.open(database)
+    try:
+        cvsift.write_database(ordered, image_dir, sorted(names), camera_mode, reader,
+                              lambda n: (src.read_keypoints(ids[n]), src.read_descriptors(ids[n]).data))
+    finally:
+        src.close()
+    _remove_journals(database)
+    ordered.replace(database)
 
 
 def _extraction_options(opts: SfmOptions, max_features: int | None = None) -> pycolmap.FeatureExtractionOptions:
