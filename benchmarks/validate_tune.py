@@ -110,7 +110,7 @@ def main(argv: list[str]) -> None:
            "default_cpu_seconds": default_cpu, "default_whole": default_whole, "seeds": rows,
            "full": {n: {"registered": v["registered"], "points3D": v["points3D"], "models": v["models"],
                         "seconds": v["seconds"]} for n, v in fv.items()},
-           "tune_rankings": {s: [[r["name"], r["connected"], r["tracks3"], r["keypoints"]] for r in d["ranking"]]
+           "tune_rankings": {s: [[r["name"], r["connected"], r["tracks"], r["keypoints"]] for r in d["ranking"]]
                              for s, d in tunes.items()},
            "same_pick": len({r["pick"] for r in rows.values()}) == 1}
     write_json(work / "validation.json", out)
