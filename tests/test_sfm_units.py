@@ -261,3 +261,26 @@ def test_an_images_features_do_not_depend_on_the_threads_that_extract_the_set(tm
             d.close()
     assert [x[2] for x in out[0]] == names
     assert out[1] == out[0] and out[2] == out[0] and out[3] == out[0]
+
+
+def test_renumbered_images_keep_their_gps_priors_and_camera(shared, tmp_path):
+    """The renumbering in name order remakes the images by COLMAP's own
+    reader: the GPS pose priors of the EXIF and the camera are those of a
+    one-thread extraction (brighton, DJI EXIF)."""
+    from tiepoint.sfm.reconstruct import SfmOptions, extract
+
+    folder = shared("brighton", "images")
+    names = sorted(p.name for p in folder.iterdir() if p.suffix.lower() in (".jpg", ".jpeg"))[:6]
+    out = []
+    for run, threads in enumerate((1, 6)):
+        db = tmp_path / f"t{run}.db"
+        extract(db, folder, names, SfmOptions(threads=threads, max_image_size=320, max_features=200))
+        d = pycolmap.Database.open(db)
+        try:
+            images = sorted(d.read_all_images(), key=lambda im: im.image_id)
+            out.append(([im.name for im in images], [str(c) for c in d.read_all_cameras()],
+                        [(p.corr_data_id.id, np.asarray(p.position).tolist()) for p in d.read_all_pose_priors()]))
+        finally:
+            d.close()
+    assert out[0][0] == names and len(out[0][2]) == len(names)
+    assert out[1] == out[0]
