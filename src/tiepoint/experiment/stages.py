@@ -33,7 +33,7 @@ variant's row in ``results.json``.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
@@ -126,7 +126,7 @@ def extract(ctx: StageContext, spec: VariantSpec, seed: None = None, deps: Deps 
     image_dir, names = ctx.image_dir(spec), ctx.names_of(spec)
     sfm = ctx.sfm(spec)
     if sfm.first_octave is None:  # the default: by the size the images are read at
-        sfm = replace(sfm, first_octave=sfm.octave_for(ctx.opts.octave_side or long_side(image_dir, names)))
+        sfm = sfm.resolved(ctx.opts.octave_side or long_side(image_dir, names))
     listed = listing(image_dir, names, ctx.ws.digests)
     # the images by their content only, so a moved workspace or a survey copied again resumes
     key = fingerprint(["extract", pycolmap.__version__, listed, sfm.fields("extract")])

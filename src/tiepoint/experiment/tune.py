@@ -61,7 +61,7 @@ from ..methods import METHODS, resolve
 from ..runtime import pool_size, process_pool
 from ..sfm import pairs as P
 from ..sfm import reconstruct as R
-from ..sfm.ledger import StageError
+from ..sfm.ledger import StageError, is_time, recorded_seconds
 from . import look
 from . import stages as S
 from .compare import Experiment, check_cameras
@@ -614,7 +614,7 @@ def _tune(images: Path, ws: Workspace, opts: TuneOptions, log: Callable[[str], N
             "sample": {**drawn.sample.todict(), "of": len(probe.names), "image_size": drawn.px,
                        "window": opts.window},
             "rounds": rounds, "seed": opts.sfm.seed, "options": opts.todict(),
-            "stage_seconds": {**{k: _seconds(ws.stages().get(k)) for k in ("look", "neighbours")
+            "stage_seconds": {**{k: recorded_seconds(ws.stages().get(k)) for k in ("look", "neighbours")
                                  if drawn.by_appearance}, **runs.seconds},
             "warnings": [warning] if warning else [],
             "predicts": "registered images and sparse 3D points of a full run with the same options; "
@@ -625,12 +625,6 @@ def _tune(images: Path, ws: Workspace, opts: TuneOptions, log: Callable[[str], N
         _kept_time(doc, before, runs.ran)
         write_json(ws.tune_json, doc)
     return doc
-
-
-def _seconds(rec: Any) -> float:
-    """A stage record's time (0 where it holds none that is a number)."""
-    v = rec.get("seconds") if isinstance(rec, dict) else None
-    return float(v) if type(v) in (int, float) and math.isfinite(v) and v >= 0 else 0.0
 
 
 def _earlier_answer(ws: Workspace) -> dict[str, Any] | None:
@@ -655,7 +649,7 @@ def _kept_time(doc: dict[str, Any], before: dict[str, Any] | None, ran: float) -
 
     now = json.loads(json.dumps(strict_json({k: doc[k] for k in ("version", "options", "rounds", "sample")})))
     same = before is not None and all(before.get(k) == now[k] for k in now)
-    time_ = lambda v: type(v) in (int, float) and math.isfinite(v) and 0 <= v < 1e9  # a time, not an edit
+    time_ = lambda v: is_time(v) and v < 1e9  # a time, not an edit
     if ran == 0.0 and same and time_(before.get("seconds")):
         doc["resume_seconds"] = doc["seconds"]
         doc["seconds"] = float(before["seconds"])
@@ -833,10 +827,10 @@ def full_estimate(ws: Workspace, tuned: dict[str, Any], names: int, cands: list[
     total = 0.0
     for c in cands:
         st = Workspace(ws.tune).variant(c["name"]).stages()
-        if not all(isinstance(st.get(k_), dict) and _seconds(st[k_]) == st[k_].get("seconds")
+        if not all(isinstance(st.get(k_), dict) and recorded_seconds(st[k_]) == st[k_].get("seconds")
                    for k_ in ("extract", "match")):
             return None  # a record edited by hand, or of another kind: no estimate rather than a wrong one
-        secs = {k_: _seconds(st.get(k_)) for k_ in ("enhance", "extract", "match")}
+        secs = {k_: recorded_seconds(st.get(k_)) for k_ in ("enhance", "extract", "match")}
         total += (secs["enhance"] / k * names + secs["extract"] / k / w * names
                   + secs["match"] / pairs / w * full_pairs)
     return total / pool_size(opts.jobs, len(cands))

@@ -51,9 +51,7 @@ class Ledger:
         rec = self.stages().get(stage)
         if not isinstance(rec, dict) or rec.get("fingerprint") != key:
             return None
-        seconds = rec.get("seconds", 0.0)
-        ok = type(seconds) in (int, float) and math.isfinite(seconds) and seconds >= 0
-        return rec if ok else None
+        return rec if is_time(rec.get("seconds", 0.0)) else None
 
     def record(self, stage: str, key: str, **info: Any) -> dict[str, Any]:
         self.root.mkdir(parents=True, exist_ok=True)
@@ -74,6 +72,18 @@ class Ledger:
                 write_json(self._stages_file, all_)
 
 
+def is_time(v: Any) -> bool:
+    """Whether a recorded ``seconds`` is a time: a finite number, not
+    negative (a record edited by hand may hold anything)."""
+    return type(v) in (int, float) and math.isfinite(v) and v >= 0
+
+
+def recorded_seconds(rec: Any) -> float:
+    """A stage record's ``seconds`` (0 where it holds none that is a time)."""
+    v = rec.get("seconds", 0.0) if isinstance(rec, dict) else None
+    return float(v) if is_time(v) else 0.0
+
+
 class StageError(Exception):
     """A stage that cannot run or whose outputs fail their check."""
 
@@ -88,8 +98,7 @@ class StageRun:
     def seconds(self) -> float:
         """What the stage cost when it was done (this run or an earlier one;
         0 where the record holds no time)."""
-        v = self.record.get("seconds", 0.0)
-        return float(v) if type(v) in (int, float) and math.isfinite(v) and v >= 0 else 0.0
+        return recorded_seconds(self.record)
 
 
 def run_stage(ledger: Ledger, name: str, key: str, check: Callable[[dict], str | None],

@@ -151,6 +151,11 @@ class SfmOptions:
             return -1
         return 0 if min(side, self.max_image_size) >= OCTAVE_ZERO_FROM else -1
 
+    def resolved(self, side: int | None) -> "SfmOptions":
+        """These options with the first octave of images whose longest
+        side is ``side`` (:meth:`octave_for`); themselves where it is set."""
+        return self if self.first_octave is not None else replace(self, first_octave=self.octave_for(side))
+
     #: the options each stage's result depends on (its fingerprint fields)
     STAGE_FIELDS = {
         "extract": ("camera_model", "single_camera", "camera_params", "max_image_size", "max_features",
@@ -222,7 +227,7 @@ def extract(database: Path, image_dir: Path, names: list[str], opts: SfmOptions,
     if opts.first_octave is None:
         from ..io.images import long_side
 
-        opts = replace(opts, first_octave=opts.octave_for(long_side(image_dir, names)))
+        opts = opts.resolved(long_side(image_dir, names))
     database.parent.mkdir(parents=True, exist_ok=True)
     part = database.with_name(database.stem + ".part" + database.suffix)
     part.unlink(missing_ok=True)
@@ -260,26 +265,25 @@ def _in_name_order(database: Path, image_dir: Path, camera_mode, reader: pycolma
     copied as they are; a database already in name order is left alone."""
     from . import cvsift
 
-    db = pycolmap.Database.open(database)
-    try:
-        images = sorted(db.read_all_images(), key=lambda im: im.image_id)
-    finally:
-        db.close()
-    names = [im.name for im in images]
-    if names == sorted(names):
-        return
-    ids = {im.name: im.image_id for im in images}
-    ordered = database.with_name(database.stem + ".ordered" + database.suffix)
-    ordered.unlink(missing_ok=True)
-    _remove_journals(ordered)
+    ordered = _renumbered(database)
     src = pycolmap.Database.open(database)
     try:
-        cvsift.write_database(ordered, image_dir, sorted(names), camera_mode, reader,
+        ids = {im.name: im.image_id for im in sorted(src.read_all_images(), key=lambda im: im.image_id)}
+        if list(ids) == sorted(ids):
+            return
+        ordered.unlink(missing_ok=True)
+        _remove_journals(ordered)
+        cvsift.write_database(ordered, image_dir, sorted(ids), camera_mode, reader,
                               lambda n: (src.read_keypoints(ids[n]), src.read_descriptors(ids[n]).data))
     finally:
         src.close()
     _remove_journals(database)
     ordered.replace(database)
+
+
+def _renumbered(database: Path) -> Path:
+    """Where :func:`_in_name_order` builds the renumbered copy of ``database``."""
+    return database.with_name(database.stem + ".ordered" + database.suffix)
 
 
 def _extraction_options(opts: SfmOptions, max_features: int | None = None) -> pycolmap.FeatureExtractionOptions:
@@ -307,7 +311,7 @@ def extract_window(path: Path, opts: SfmOptions) -> tuple[np.ndarray, np.ndarray
     if bitmap is None:
         raise ValueError(f"{path}: COLMAP cannot read it")
     w, h = bitmap.width, bitmap.height
-    opts = replace(opts, first_octave=opts.octave_for(max(w, h)))
+    opts = opts.resolved(max(w, h))
     if max(w, h) > opts.max_image_size:  # as COLMAP's reader shrinks it
         s = opts.max_image_size / max(w, h)
         bitmap.rescale(max(1, round(w * s)), max(1, round(h * s)))
