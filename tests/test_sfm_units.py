@@ -284,3 +284,27 @@ def test_renumbered_images_keep_their_gps_priors_and_camera(shared, tmp_path):
             d.close()
     assert out[0][0] == names and len(out[0][2]) == len(names)
     assert out[1] == out[0]
+
+
+def test_a_renumbering_killed_midway_leaves_nothing_behind(tmp_path):
+    """kill -9 while a database was renumbered leaves its half-written copy
+    beside it; the next extraction removes it (with one thread it renumbers
+    nothing, so nothing else would) and writes a whole database."""
+    from PIL import Image
+
+    from tiepoint.sfm.reconstruct import SfmOptions, database_images, extract
+
+    rng = np.random.default_rng(2)
+    folder = tmp_path / "img"
+    folder.mkdir()
+    base = (255 * rng.random((240, 400))).astype(np.uint8)
+    for i in range(3):
+        Image.fromarray(np.stack([base[:, 20 * i:20 * i + 320]] * 3, -1)).save(folder / f"{i}.jpg")
+    db = tmp_path / "v" / "database.db"
+    db.parent.mkdir()
+    stale = [db.parent / "database.part.ordered.db", db.parent / "database.part.ordered.db-journal"]
+    for p in stale:
+        p.write_bytes(b"half a database")
+    extract(db, folder, ["0.jpg", "1.jpg", "2.jpg"], SfmOptions(threads=1, max_features=200))
+    assert not any(p.exists() for p in stale)
+    assert database_images(db) == ["0.jpg", "1.jpg", "2.jpg"]

@@ -230,8 +230,9 @@ def extract(database: Path, image_dir: Path, names: list[str], opts: SfmOptions,
         opts = opts.resolved(long_side(image_dir, names))
     database.parent.mkdir(parents=True, exist_ok=True)
     part = database.with_name(database.stem + ".part" + database.suffix)
-    part.unlink(missing_ok=True)
-    _remove_journals(part)
+    for stale in (part, _renumbered(part)):  # left by a run killed while it extracted
+        stale.unlink(missing_ok=True)
+        _remove_journals(stale)
     if opts.extractor == "opencv":
         _extract_opencv(part, image_dir, names, opts, shared)
         _remove_journals(database)
