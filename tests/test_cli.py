@@ -259,6 +259,11 @@ def test_degrade_checks_values_before_any_file(tmp_path, folder, capsys):
     rc, err = _run(["degrade", str(folder), str(out), "--kind", "lowlight", "--param", "gamma=-1"], capsys)
     assert rc == 2 and err == ["tiepoint: lowlight: parameter 'gamma' must be > 0, got -1.0"]
     assert not out.exists()
+    # a photon count past any sensor's (NumPy's Poisson sampler refused it on every file, exit 1)
+    for kind, p in (("night", "photons"), ("lowlight", "peak")):
+        rc, err = _run(["degrade", str(folder), str(out), "--kind", kind, "--param", f"{p}=1e308"], capsys)
+        assert rc == 2 and len(err) == 1 and f"parameter '{p}' must be" in err[0] and "1e+07" in err[0], err
+        assert not out.exists()
 
 
 def test_every_library_error_has_its_exit_status_in_one_place():

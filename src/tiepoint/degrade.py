@@ -187,6 +187,10 @@ class DegradationCall:
         return self.degradation.func(image, **self.values, **seed)
 
 
+#: the most photons at white a noise model takes: a sensor's full well holds about 10^4 to 10^5 electrons, and
+#: NumPy's Poisson sampler refuses a mean past about 10^19 (a value past it failed every file, not the option)
+MAX_PHOTONS = 1e7
+
 DEGRADATIONS: dict[str, Degradation] = {d.name: d for d in (
     Degradation("contrast", reduce_contrast, signature_params(reduce_contrast, {
         "alpha": "contrast kept around the grey mean (1: unchanged)"}, valid={"alpha": Range(0, 1, low_open=True)}),
@@ -195,7 +199,7 @@ DEGRADATIONS: dict[str, Degradation] = {d.name: d for d in (
         "a": "scale before the power law", "beta": "scale after it", "gamma": "exponent (above 1 darkens)",
         "peak": "photons of a white pixel (lower is noisier; 0: no shot noise)",
         "sigma": "read noise on [0, 1] (0: none)"},
-        valid={"a": POSITIVE, "beta": POSITIVE, "gamma": POSITIVE, "peak": Range(0), "sigma": Range(0)},
+        valid={"a": POSITIVE, "beta": POSITIVE, "gamma": POSITIVE, "peak": Range(0, MAX_PHOTONS), "sigma": Range(0)},
         skip=("seed",)),
         "low light x' = beta (a x)^gamma with Poisson-Gaussian noise", seeded=True),
     Degradation("vignette", vignette, signature_params(vignette, {
@@ -208,7 +212,8 @@ DEGRADATIONS: dict[str, Degradation] = {d.name: d for d in (
         "read_noise": "read noise, electrons (0: none)",
         "vignetting": "lens fall-off at the corners, 1 - v r^2 (0: none)",
         "iso": "the camera's gain after the sensor (1: the exposure as it fell)"},
-        valid={"gain": Range(0, 1, low_open=True), "photons": POSITIVE, "read_noise": Range(0),
+        valid={"gain": Range(0, 1, low_open=True), "photons": Range(0, MAX_PHOTONS, low_open=True),
+               "read_noise": Range(0),
                "vignetting": Range(0, 1, high_open=True), "iso": POSITIVE}, skip=("seed",)),
         "night exposure: linear light x gain, fall-off, Poisson photons, read noise, sRGB curve", seeded=True),
 )}
