@@ -21,13 +21,12 @@ import tempfile
 import time
 from pathlib import Path
 
-from tiepoint.sfm import cvsift  # tiepoint first: it loads zlib before pycolmap
+from tiepoint.experiment.options import DEFAULT_SWEEP as SWEEP  # tiepoint first: it loads zlib before pycolmap
+from tiepoint.sfm import cvsift
 from tiepoint.io.images import long_side
 from tiepoint.sfm import reconstruct as R
 
 import pycolmap  # noqa: E402
-
-SWEEP = (0.004, 0.002, 0.001)
 
 
 def main(argv: list[str]) -> None:
@@ -39,7 +38,14 @@ def main(argv: list[str]) -> None:
     a = ap.parse_args(argv)
     pycolmap.logging.minloglevel = 2
     src = Path(a.images)
+    if not src.is_dir():
+        ap.error(f"{src}: not a folder")
+    if a.count < 1 or a.repeats < 1:
+        ap.error("--images and --repeats must be at least 1")
     names = sorted(p.name for p in src.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png", ".tif"))[:a.count]
+    if not names:
+        ap.error(f"{src}: no .jpg, .jpeg, .png or .tif images")
+    cap = R.SfmOptions().max_features  # COLMAP's and OpenCV's alike
     side = min(long_side(src, names) or a.max_image_size, a.max_image_size)  # as the images are read
     with tempfile.TemporaryDirectory() as tmp:
         def colmap(t: float) -> float:
@@ -51,7 +57,7 @@ def main(argv: list[str]) -> None:
         def opencv(t: float) -> float:
             t0 = time.perf_counter()
             for n in names:
-                cvsift.detect(src / n, a.max_image_size, t, 8192)
+                cvsift.detect(src / n, a.max_image_size, t, cap)
             return (time.perf_counter() - t0) / len(names)
 
         for rep in range(a.repeats):

@@ -66,12 +66,12 @@ from . import look
 from . import stages as S
 from .compare import Experiment, check_cameras
 from .context import StageContext, log as default_log, refuse_overlap
-from .options import PROCESS_DIED, ExperimentError, ExperimentOptions, VariantSpec, WorkFailed, reserved
+from .options import DEFAULT_SWEEP, PROCESS_DIED, ExperimentError, ExperimentOptions, VariantSpec, WorkFailed, reserved
 from .results import TUNE_GATE, TUNE_RANKED_BY
 from .workspace import Workspace
 from ..text import duration
 
-SWEEP = (0.004, 0.002, 0.001)
+SWEEP = DEFAULT_SWEEP  # the candidates' sweep is compare's
 #: the mapping seeds of compare --auto's finalists (the choice, the control, the original) unless --repeats says
 AUTO_REPEATS = 3
 #: the least free room a tune or a compare starts with (their databases and models alone take tens of MB)
