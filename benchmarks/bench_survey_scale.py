@@ -3,19 +3,29 @@ image, today's settings against faster ones, in the same run (docs/scale.md).
 
     python benchmarks/bench_survey_scale.py SURVEY WORKDIR [--sizes 165] [--configs today,fast]
         [--methods clahe --thresholds 0.002] [--mapper global] [--matcher spatial] [--jobs 2] [--threads 1]
+        [--subset first|block] [--truth MODEL]
 
 SURVEY is a folder of GPS-tagged images (the bright renders of ``tiepoint
 demo WS --images 400 --image-size 2000x1500 --render-only``, or a real
-survey); a size N takes its first N images in name order (the first flight
-lines: a compact block).  Every size and configuration is a ``compare`` of
+survey); a size N takes its first N images in name order (``--subset
+first``: the first flight lines, which for a few lines is a long, narrow
+strip) or the N whose GPS positions are nearest the survey's middle
+(``--subset block``: a compact block of several lines).  ``--truth`` (a
+COLMAP model of the true cameras: the render's ``truth/``) adds each
+variant's camera position and rotation errors against it, so that a model
+which registers every image but is bent or folded is seen as such.  Every size and configuration is a ``compare`` of
 the same variants with spatial matching (the pairs the GPS gives, at every
 size, so that sizes compare), in a workspace of its own; the figures per
 stage come from the stages' own records.  Configurations:
 
 * ``today``: the defaults of 22 December 2026 (COLMAP's SIFT from the first
-  octave -1, 8,192 features, 20 neighbours);
+  octave -1, 8,192 features, 20 neighbours, the global mapper on every
+  track);
 * ``default``: today's defaults (the first octave by the size the images
-  are read at: 0 from 1,000 px);
+  are read at: 0 from 1,000 px; the global mapper on 1,000 tracks per
+  image);
+* ``every``: the defaults but the global mapper on every track (as until
+  23 December);
 * ``fast``: the levers as given (``--fast``, JSON);
 * ``opencv``: OpenCV's SIFT, one detection for the sweep (--extractor opencv);
 * ``n12``, ``f4096``: one lever at a time on top of ``default``.
@@ -40,8 +50,9 @@ from tiepoint.sfm.reconstruct import SfmOptions
 import pycolmap  # noqa: E402
 
 CONFIGS = {
-    "today": {"first_octave": -1},
+    "today": {"first_octave": -1, "global_tracks": 0},
     "default": {},
+    "every": {"global_tracks": 0},
     "n12": {"neighbours": 12},
     "f4096": {"max_features": 4096},
     "opencv": {"extractor": "opencv"},
@@ -68,17 +79,34 @@ def variant_seconds(ws: Path) -> dict[str, dict[str, float]]:
     return out
 
 
+def block(images: Path, every: list[str], size: int) -> list[str]:
+    """The ``size`` images whose GPS positions are nearest the middle (the
+    median position) of the survey's, in name order."""
+    import numpy as np
+
+    from tiepoint.geo.gps import image_fixes, projected
+
+    fixes, _ = image_fixes(images, every)
+    if len(fixes) < size:
+        sys.exit(f"{images}: {len(fixes)} of {len(every)} images have a GPS position; --subset block needs {size}")
+    pos, _ = projected(fixes)
+    middle = np.median(np.array(list(pos.values())), axis=0)
+    near = sorted(pos, key=lambda n: (float(np.linalg.norm(pos[n][:2] - middle[:2])), n))[:size]
+    return sorted(near)
+
+
 def run(images: Path, names: list[str], ws: Path, sfm: SfmOptions, a) -> dict:
     thresholds = [float(t) for t in a.thresholds.split(",") if t]
     opts = ExperimentOptions(methods=[m for m in a.methods.split(",") if m], thresholds=thresholds, jobs=a.jobs,
-                             names=names, quality=False, georeference=False, sfm=sfm)
+                             names=names, quality=False, georeference=False, sfm=sfm, reference_model=a.truth)
     t = time.perf_counter()
     doc = Experiment(images, ws, opts, log=lambda m: None).run(command="bench_survey_scale")
     wall = time.perf_counter() - t
     return {"wall": wall, "resumed": bool(doc["timing"].get("resumed")), "stages": stage_seconds(ws),
             "per_variant": variant_seconds(ws),
             "variants": {v["name"]: {"registered": v["registered"], "points3D": v["points3D"], "images": v["images"],
-                                     "keypoints": v["keypoints"], "pairs": v["verified_pairs"]}
+                                     "keypoints": v["keypoints"], "pairs": v["verified_pairs"],
+                                     **({"pose": v["pose"]} if v.get("pose") else {})}
                          for v in doc["variants"]}}
 
 
@@ -98,6 +126,9 @@ def main(argv: list[str]) -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--max-image-size", type=int, default=3200)
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--subset", choices=("first", "block"), default="first",
+                    help="a size N takes the first N images by name, or the N nearest the survey's middle")
+    ap.add_argument("--truth", type=Path, default=None, help="a COLMAP model of the true cameras: pose errors")
     add_camera_model(ap)
     a = ap.parse_args(argv)
     pycolmap.logging.minloglevel = 2
@@ -107,15 +138,17 @@ def main(argv: list[str]) -> None:
     out_path = work / "scale.json"
     out = json.loads(out_path.read_text()) if out_path.is_file() else {}
     for size in (int(s) for s in a.sizes.split(",")):
-        names = every[:size]
+        if size > len(every):
+            sys.exit(f"{images}: {len(every)} images, fewer than the size {size}")
+        names = every[:size] if a.subset == "first" else block(images, every, size)
         for config in a.configs.split(","):
             sfm = SfmOptions(max_image_size=a.max_image_size, matcher=a.matcher, mapper=a.mapper,
                              camera_model=a.camera_model, threads=a.threads, **configs[config])
-            key = f"{size}-{config}"
+            key = f"{size}-{config}" + ("-block" if a.subset == "block" else "")
             out[key] = {"size": size, "config": config, "options": configs[config],
                         **run(images, names, work / key, sfm, a)}
             write_json(out_path, out)
-            r, base = out[key], out.get(f"{size}-today")
+            r, base = out[key], out.get(key.replace(f"-{config}", "-today", 1))
             per = {k: v / size for k, v in r["stages"].items()}
             said = " ".join(f"{k} {v:.1f}" for k, v in sorted(per.items()))
             pts = {n: v["points3D"] for n, v in r["variants"].items()}
@@ -124,8 +157,14 @@ def main(argv: list[str]) -> None:
                 ratio = (f" | wall {r['wall'] / base['wall']:.2f}x today; points "
                          + ", ".join(f"{n} {pts[n] / max(base['variants'][n]['points3D'], 1):.2f}" for n in pts))
             print(f"| {size} | {config} | {r['wall']:.0f} s | {said} s/image | "
-                  + ", ".join(f"{n} {v['registered']:.0f}/{v['images']} {v['points3D']:.0f}" for n, v in
+                  + ", ".join(f"{n} {v['registered']:.0f}/{v['images']} {v['points3D']:.0f}{posed(v)}" for n, v in
                               r["variants"].items()) + ratio + " |", flush=True)
+
+
+def posed(v: dict) -> str:
+    """`` (0.03 m, 0.02 deg)``: the median camera position and rotation errors, where measured."""
+    p = v.get("pose")
+    return f" ({p['position_median']:.3g} m, {p['rotation_median_deg']:.2g} deg)" if p else ""
 
 
 if __name__ == "__main__":

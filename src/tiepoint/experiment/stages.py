@@ -233,7 +233,8 @@ def mapping(ctx: StageContext, spec: VariantSpec, seed: int, deps: Deps) -> Stag
     colour_from = str(ctx.images) if spec.kind == "enhanced" and ctx.opts.colours == "original" else ""
     # the originals' content is in the fingerprint already, through the enhance stage's (whose batch knows a
     # changed original by its content and writes its enhanced image again): not their path
-    key = fingerprint(["map", matched.record["fingerprint"], seed, sfm.fields("map"), ctx.opts.colours,
+    mapper = R.mapper_for(sfm, len(names))
+    key = fingerprint(["map", matched.record["fingerprint"], seed, sfm.map_fields(mapper), ctx.opts.colours,
                        bool(colour_from)])
     out = v.sparse(seed)
 
@@ -243,8 +244,6 @@ def mapping(ctx: StageContext, spec: VariantSpec, seed: int, deps: Deps) -> Stag
         except Exception as e:  # a model folder that does not load
             return f"its models do not load ({type(e).__name__})"
         return None if sizes == rec.get("models") else "its model folder does not hold the recorded models"
-
-    mapper = R.mapper_for(sfm, len(names))
 
     def work() -> dict[str, Any]:
         models = R.mapping(v.database, image_dir, out, sfm, seed, mapper)

@@ -42,6 +42,12 @@ MAPPERS = ("auto", "incremental", "global", "hierarchical")
 GLOBAL_FROM = 200
 
 
+#: the global mapper's tracks per image for positioning and bundle adjustment (every match is triangulated
+#: afterwards): on 165 renders of 11,400 features, 237 s against 587 s (one call, the machine otherwise idle) for
+#: the same points and camera errors (docs/scale.md); sets of fewer features per image use every track anyway
+GLOBAL_TRACKS = 1000
+
+
 #: the longest side (px, as the images are read) from which SIFT starts at the image's own size by default
 #: (first octave 0): at 2,000 px COLMAP's doubling costs 6.8 times the time for the same capped features
 #: (docs/scale.md); below, the doubled octave finds the small features a small image needs
@@ -89,6 +95,12 @@ class SfmOptions:
     mapper: str = option("incremental", "incremental (COLMAP's, one image at a time), global (COLMAP 4's global "
                          f"mapper, GLOMAP), hierarchical (clusters mapped apart, then merged), or auto (global from "
                          f"{GLOBAL_FROM} images)", choices=MAPPERS)
+    #: the global mapper positions the cameras and adjusts the bundle on the longest tracks until every image
+    #: has this many (COLMAP's ``track_required_tracks_per_view``), then triangulates every match; 0: every track
+    global_tracks: int = option(GLOBAL_TRACKS, "global mapper: position the cameras and adjust the bundle on the "
+                                "longest tracks until every image has this many, then triangulate every match "
+                                "(0: every track, 2.5 times slower on 165 images of 11,000 features: docs/scale.md)",
+                                valid=Range(0))
     #: sequential matching: frames that look alike far apart in time are matched too
     loop_detection: bool = option(True, "sequential matcher: match only the next frames, not the frames that look "
                                   "alike far apart in time", off="--no-loop-detection")
@@ -121,7 +133,8 @@ class SfmOptions:
         if self.first_octave is not None and self.first_octave not in (-1, 0, 1):
             raise ValueError(f"SIFT first octave must be -1, 0 or 1, not {self.first_octave!r}")
         for name, low, high in (("max_image_size", 1, None), ("max_features", 1, None), ("threads", 1, 1024),
-                                ("sequential_overlap", 1, None), ("seed", 0, 2**32 - 1), ("min_model_size", 2, None)):
+                                ("sequential_overlap", 1, None), ("seed", 0, 2**32 - 1), ("min_model_size", 2, None),
+                                ("global_tracks", 0, 2**31 - 1)):
             v = getattr(self, name)
             if type(v) is not int or v < low or (high is not None and v > high):
                 raise ValueError(f"{name} must be a whole number from {low}" + (f" to {high}" if high else "")
@@ -173,6 +186,16 @@ class SfmOptions:
         out = {k: getattr(self, k) for k in self.STAGE_FIELDS[stage]}
         out.update({k: getattr(self, k) for k, default in self.LATER_FIELDS.get(stage, {}).items()
                     if getattr(self, k) != default})
+        return out
+
+    def map_fields(self, mapper: str) -> dict[str, Any]:
+        """The options the mapping by ``mapper`` (as resolved: :func:`mapper_for`)
+        depends on, for its fingerprint: :meth:`fields` of ``map``, and the
+        global mapper's tracks where it runs with a limit (a model mapped
+        before the limit existed, with every track, stays up to date)."""
+        out = self.fields("map")
+        if mapper == "global" and self.global_tracks:
+            out["global_tracks"] = self.global_tracks
         return out
 
     #: the detector's options a candidate may set for itself (tune's candidates, compare's variants)
@@ -542,6 +565,8 @@ def _global(db: Path, image_dir: Path, raw: Path, opts: SfmOptions, seed: int) -
     go.mapper.bundle_adjustment.ceres.use_gpu = False
     go.mapper.rotation_averaging.random_seed = seed
     go.mapper.global_positioning.random_seed = seed
+    if opts.global_tracks:
+        go.mapper.track_required_tracks_per_view = opts.global_tracks
     return pycolmap.global_mapping(db, image_dir, raw, options=go)
 
 

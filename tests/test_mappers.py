@@ -1,0 +1,55 @@
+"""The global mapper's track limit (issue 29): real COLMAP runs on the
+built-in survey's database, and the fingerprint that decides a remap."""
+
+from pathlib import Path
+
+import pytest
+
+from tiepoint.sfm import reconstruct as R
+from tiepoint.sfm.reconstruct import SfmOptions
+
+
+def _points(models) -> bytes:
+    return (Path(models) / "0" / "points3D.bin").read_bytes()
+
+
+def test_the_global_mappers_track_limit_reaches_colmap_and_keeps_the_model(experiment, survey, tmp_path):
+    """A limit above every image's tracks maps byte for byte what every
+    track does; a limit below them maps another model (so the option
+    reaches COLMAP) that still registers every image, with every match
+    triangulated afterwards, and cameras as close to the true ones."""
+    ws, _, _ = experiment
+    db = ws / "variants" / "original" / "database.db"
+    runs = {}
+    for limit in (0, 10**6, 20):
+        out = tmp_path / f"t{limit}"
+        models = R.mapping(db, survey.dark, out, SfmOptions(global_tracks=limit), 0, "global")
+        runs[limit] = (out, models[0], R.pose_errors(models[0], R.read_model(survey.truth)))
+    every, huge, few = runs[0], runs[10**6], runs[20]
+    assert every[1].num_reg_images() == 12
+    assert _points(huge[0]) == _points(every[0])
+    assert _points(few[0]) != _points(every[0])
+    assert few[1].num_reg_images() == 12
+    # retriangulation brings back the points the positioning left out: within a tenth of every track's
+    assert few[1].num_points3D() == pytest.approx(every[1].num_points3D(), rel=0.1)
+    # the survey's spread is about 100 m; every track gives centimetres, the limit no worse than twice that + 5 cm
+    assert few[2]["position_median"] < 2 * every[2]["position_median"] + 0.05
+    assert few[2]["rotation_median_deg"] < 2 * every[2]["rotation_median_deg"] + 0.05
+
+
+def test_a_remap_follows_the_track_limit_only_where_the_global_mapper_runs():
+    """The limit is in the mapping's fingerprint for the global mapper only,
+    and not at 0 (every track, as before the limit existed), so incremental
+    workspaces and global ones mapped with every track stay up to date."""
+    default, every, other = SfmOptions(), SfmOptions(global_tracks=0), SfmOptions(global_tracks=300)
+    assert default.global_tracks == R.GLOBAL_TRACKS == 1000
+    assert default.map_fields("incremental") == every.map_fields("incremental") == other.map_fields("incremental")
+    assert "global_tracks" not in every.map_fields("global")
+    assert default.map_fields("global")["global_tracks"] == 1000
+    assert other.map_fields("global") != default.map_fields("global")
+
+
+@pytest.mark.parametrize("bad", [-1, 1.5, "many", 2**31])
+def test_a_track_limit_that_is_not_a_count_is_refused(bad):
+    with pytest.raises(ValueError, match="global_tracks"):
+        SfmOptions(global_tracks=bad)
