@@ -36,7 +36,10 @@ def main(argv: list[str]) -> None:
     a = ap.parse_args(argv)
     if not a.database.is_file():
         sys.exit(f"{a.database}: no such database")
-    limits = [int(t) for t in a.tracks.split(",") if t.strip()]
+    try:
+        limits = [int(t) for t in a.tracks.split(",") if t.strip()]
+    except ValueError:
+        limits = []
     if not limits or min(limits) < 0:
         sys.exit("--tracks: one or more whole numbers, 0 or more")
     ref = R.read_model(a.truth) if a.truth else None

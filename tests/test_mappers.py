@@ -32,7 +32,7 @@ def test_the_global_mappers_track_limit_reaches_colmap_and_keeps_the_model(exper
     assert few[1].num_reg_images() == 12
     # retriangulation brings back the points the positioning left out: within a tenth of every track's
     assert few[1].num_points3D() == pytest.approx(every[1].num_points3D(), rel=0.1)
-    # the survey's spread is about 100 m; every track gives centimetres, the limit no worse than twice that + 5 cm
+    # the 4 x 3 survey spans about 86 x 27 m; every track gives centimetres, the limit no worse than twice that + 5 cm
     assert few[2]["position_median"] < 2 * every[2]["position_median"] + 0.05
     assert few[2]["rotation_median_deg"] < 2 * every[2]["rotation_median_deg"] + 0.05
 
@@ -47,6 +47,28 @@ def test_a_remap_follows_the_track_limit_only_where_the_global_mapper_runs():
     assert "global_tracks" not in every.map_fields("global")
     assert default.map_fields("global")["global_tracks"] == 1000
     assert other.map_fields("global") != default.map_fields("global")
+    assert every.map_fields("global") == every.fields("map")
+
+
+def test_a_workspace_saved_before_the_track_limit_reads_as_mapped_on_every_track():
+    """Its global models were mapped on every track: read back with 0, so
+    ``dense`` or ``report`` on it does not map it again; saved with a
+    limit, the limit is read back."""
+    from tiepoint.experiment.options import ExperimentOptions
+
+    saved = ExperimentOptions().todict()
+    assert saved["sfm"]["global_tracks"] == 1000
+    assert ExperimentOptions.fromdict(saved).sfm.global_tracks == 1000
+    del saved["sfm"]["global_tracks"]
+    assert ExperimentOptions.fromdict(saved).sfm.global_tracks == 0
+
+
+def test_a_track_limit_past_colmaps_integers_is_refused_with_its_flag(tmp_path, capsys):
+    from tiepoint.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["compare", str(tmp_path), str(tmp_path / "ws"), "--global-tracks", str(2**31)])
+    assert e.value.code == 2 and "--global-tracks" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("bad", [-1, 1.5, "many", 2**31])

@@ -82,7 +82,8 @@ class ExperimentOptions:
     def fromdict(cls, d: dict[str, Any]) -> "ExperimentOptions":
         """The inverse of :meth:`todict` (an ``experiment.json``'s options)."""
         d = dict(d)
-        d["sfm"] = R.SfmOptions(**d["sfm"])
+        # options saved before the global mapper's track limit existed were mapped on every track
+        d["sfm"] = R.SfmOptions(**{"global_tracks": 0, **d["sfm"]})
         if d.get("dense"):
             d["dense"] = DenseOptions(**d["dense"])
         for k in ("reference_images", "reference_model", "gcp", "pairs"):

@@ -258,7 +258,8 @@ def mapping(ctx: StageContext, spec: VariantSpec, seed: int, deps: Deps) -> Stag
         ctx.log(f"  {spec.name}: seed {seed}: {mapper} mapping, {len(models)} model(s), "
                 f"{ctx.registered(models)}/{len(names)} registered, {models[0].num_points3D() if models else 0} "
                 "points")
-        return {"models": _model_sizes(models), "mapper": mapper}
+        return {"models": _model_sizes(models), "mapper": mapper,
+                **({"global_tracks": sfm.global_tracks} if mapper == "global" else {})}
 
     return run_stage(v, f"map-{seed}", key, check, work, ctx.log, spec.name)
 

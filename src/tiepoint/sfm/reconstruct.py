@@ -43,7 +43,7 @@ GLOBAL_FROM = 200
 
 
 #: the global mapper's tracks per image for positioning and bundle adjustment (every match is triangulated
-#: afterwards): on 165 renders of 11,400 features, 237 s against 587 s (one call, the machine otherwise idle) for
+#: afterwards): on 165 renders of 11,400 features, 237 s against 600 s (one call, the machine otherwise idle) for
 #: the same points and camera errors (docs/scale.md); sets of fewer features per image use every track anyway
 GLOBAL_TRACKS = 1000
 
@@ -99,8 +99,8 @@ class SfmOptions:
     #: has this many (COLMAP's ``track_required_tracks_per_view``), then triangulates every match; 0: every track
     global_tracks: int = option(GLOBAL_TRACKS, "global mapper: position the cameras and adjust the bundle on the "
                                 "longest tracks until every image has this many, then triangulate every match "
-                                "(0: every track, 2.5 times slower on 165 images of 11,000 features: docs/scale.md)",
-                                valid=Range(0))
+                                "(0: every track, 2.5 times slower on 165 images of 11,400 features: docs/scale.md)",
+                                valid=Range(0, 2**31 - 1))
     #: sequential matching: frames that look alike far apart in time are matched too
     loop_detection: bool = option(True, "sequential matcher: match only the next frames, not the frames that look "
                                   "alike far apart in time", off="--no-loop-detection")
