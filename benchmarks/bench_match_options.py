@@ -16,6 +16,7 @@ seed 0.  Prints one Markdown row per configuration.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import shutil
 import sys
@@ -56,10 +57,8 @@ def main(argv: list[str]) -> None:
             mo = pycolmap.FeatureMatchingOptions()
             mo.num_threads = 1
             for key, value in fields.items():
-                obj, *path = [mo] + key.split(".")[:-1]
-                for p in path:
-                    obj = getattr(obj, p)
-                setattr(obj, key.split(".")[-1], value)
+                *owners, name = key.split(".")
+                setattr(functools.reduce(getattr, owners, mo), name, value)
             vo = pycolmap.TwoViewGeometryOptions()
             vo.ransac.random_seed = 0
             po = pycolmap.ImportedPairingOptions()
