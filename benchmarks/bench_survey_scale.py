@@ -2,8 +2,8 @@
 image, today's settings against faster ones, in the same run (docs/scale.md).
 
     python benchmarks/bench_survey_scale.py SURVEY WORKDIR [--sizes 165] [--configs today,fast]
-        [--methods clahe --thresholds 0.002] [--mapper global] [--matcher spatial] [--jobs 2] [--threads 1]
-        [--subset first|block] [--truth MODEL]
+        [--methods clahe --thresholds 0.002] [--mapper global] [--matcher spatial] [--jobs 2] [--threads 1] [--repeats 1]
+        [--subset first|block] [--truth MODEL] [--base today]
 
 SURVEY is a folder of GPS-tagged images (the bright renders of ``tiepoint
 demo WS --images 400 --image-size 2000x1500 --render-only``, or a real
@@ -28,10 +28,12 @@ stage come from the stages' own records.  Configurations:
   23 December);
 * ``fast``: the levers as given (``--fast``, JSON);
 * ``opencv``: OpenCV's SIFT, one detection for the sweep (--extractor opencv);
-* ``n12``, ``f4096``: one lever at a time on top of ``default``.
+* ``n12``, ``f4096``: one lever at a time on top of ``default``;
+* ``by-variant``: the defaults, each variant whole in one process of the
+  pool (the local schedule until 24 December) instead of step by step.
 
-Prints one Markdown row per run, and the ratios against ``today`` of the
-same size; writes WORKDIR/scale.json.
+Prints one Markdown row per run, and the ratios against ``today`` (or
+``--base``) of the same size; writes WORKDIR/scale.json.
 """
 
 from __future__ import annotations
@@ -56,6 +58,8 @@ CONFIGS = {
     "n12": {"neighbours": 12},
     "f4096": {"max_features": 4096},
     "opencv": {"extractor": "opencv"},
+    # the defaults, each variant whole in one process of the pool (the local schedule until 24 December)
+    "by-variant": {"schedule": "variants"},
 }
 
 
@@ -95,12 +99,15 @@ def block(images: Path, every: list[str], size: int) -> list[str]:
     return sorted(near)
 
 
-def run(images: Path, names: list[str], ws: Path, sfm: SfmOptions, a) -> dict:
+def run(images: Path, names: list[str], ws: Path, sfm: SfmOptions, a, schedule: str = "steps") -> dict:
     thresholds = [float(t) for t in a.thresholds.split(",") if t]
     opts = ExperimentOptions(methods=[m for m in a.methods.split(",") if m], thresholds=thresholds, jobs=a.jobs,
+                             repeats=a.repeats,
                              names=names, quality=False, georeference=False, sfm=sfm, reference_model=a.truth)
     t = time.perf_counter()
-    doc = Experiment(images, ws, opts, log=lambda m: None).run(command="bench_survey_scale")
+    exp = Experiment(images, ws, opts, log=lambda m: None)
+    exp.schedule = schedule
+    doc = exp.run(command="bench_survey_scale")
     wall = time.perf_counter() - t
     return {"wall": wall, "resumed": bool(doc["timing"].get("resumed")), "stages": stage_seconds(ws),
             "per_variant": variant_seconds(ws),
@@ -126,8 +133,11 @@ def main(argv: list[str]) -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--max-image-size", type=int, default=3200)
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=1, help="mapping seeds per variant")
     ap.add_argument("--subset", choices=("first", "block"), default="first",
                     help="a size N takes the first N images by name, or the N nearest the survey's middle")
+    ap.add_argument("--base", default="today", choices=sorted(CONFIGS),
+                    help="the configuration the ratios are against (run it first in the same call)")
     ap.add_argument("--truth", type=Path, default=None, help="a COLMAP model of the true cameras: pose errors")
     add_camera_model(ap)
     a = ap.parse_args(argv)
@@ -142,19 +152,21 @@ def main(argv: list[str]) -> None:
             sys.exit(f"{images}: {len(every)} images, fewer than the size {size}")
         names = every[:size] if a.subset == "first" else block(images, every, size)
         for config in a.configs.split(","):
+            levers = dict(configs[config])
+            schedule = levers.pop("schedule", "steps")
             sfm = SfmOptions(max_image_size=a.max_image_size, matcher=a.matcher, mapper=a.mapper,
-                             camera_model=a.camera_model, threads=a.threads, **configs[config])
+                             camera_model=a.camera_model, threads=a.threads, **levers)
             key = f"{size}-{config}" + ("-block" if a.subset == "block" else "")
             out[key] = {"size": size, "config": config, "options": configs[config],
-                        **run(images, names, work / key, sfm, a)}
+                        **run(images, names, work / key, sfm, a, schedule)}
             write_json(out_path, out)
-            r, base = out[key], out.get(key.replace(f"-{config}", "-today", 1))
+            r, base = out[key], out.get(key.replace(f"-{config}", f"-{a.base}", 1))
             per = {k: v / size for k, v in r["stages"].items()}
             said = " ".join(f"{k} {v:.1f}" for k, v in sorted(per.items()))
             pts = {n: v["points3D"] for n, v in r["variants"].items()}
             ratio = ""
-            if base and config != "today":
-                ratio = (f" | wall {r['wall'] / base['wall']:.2f}x today; points "
+            if base and config != a.base:
+                ratio = (f" | wall {r['wall'] / base['wall']:.2f}x {a.base}; points "
                          + ", ".join(f"{n} {pts[n] / max(base['variants'][n]['points3D'], 1):.2f}" for n in pts))
             print(f"| {size} | {config} | {r['wall']:.0f} s | {said} s/image | "
                   + ", ".join(f"{n} {v['registered']:.0f}/{v['images']} {v['points3D']:.0f}{posed(v)}" for n, v in

@@ -10,9 +10,10 @@ Enhanced variants take their point colours from the original images
 camera.
 
 Each variant's stages are those of the stage table
-(:data:`tiepoint.experiment.stages.STAGES`), run in this process, one
-variant per process of a pool, or each step as a task on a Dask cluster:
-the same steps, so the same results.  Each measure is the paper's: images,
+(:data:`tiepoint.experiment.stages.STAGES`), run in this process, each
+step on a local pool of processes as soon as the steps it needs are done
+(:func:`run_on_pool`), or each step as a task on a Dask cluster: the same
+steps, so the same results.  Each measure is the paper's: images,
 keypoints per image, verified matches, number of models, and for the
 largest model registered images, 3D points, observations (tie points),
 mean track length and mean reprojection error; with a reference model,
@@ -27,7 +28,7 @@ import json
 import math
 import platform
 import time
-from concurrent.futures import as_completed
+from concurrent.futures import FIRST_COMPLETED, Executor, Future, as_completed, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import replace
 from pathlib import Path
@@ -58,6 +59,11 @@ MIN_FREE = 256 << 20
 
 
 class Experiment:
+    #: how a local pool of two or more processes runs the variants: ``steps``, every step as soon as the steps it
+    #: needs are done (:func:`run_on_pool`); ``variants``, each variant whole in one process (until 24 December,
+    #: kept as the benchmarks' baseline). The results are the same; only the wall time differs.
+    schedule = "steps"
+
     @classmethod
     def reopen(cls, workspace: str | Path, log: Callable[[str], None] = default_log,
                **changes: Any) -> tuple["Experiment", str]:
@@ -154,15 +160,12 @@ class Experiment:
         Dask cluster, one variant per process, or one after the other."""
         if self.opts.scheduler is not None:
             return self._run_dask(specs), len(specs)
-        jobs = pool_size(self.opts.jobs, len(specs), VARIANT_MEMORY)
+        at_most = len(specs) * (self.opts.repeats if self.schedule == "steps" else 1)  # the seeds map at once
+        jobs = pool_size(self.opts.jobs, at_most, VARIANT_MEMORY)
         pace = Pace(len(specs), jobs, self.log)
         if jobs > 1:
             with process_pool(jobs, colmap_log=int(pycolmap.logging.minloglevel)) as pool:
-                futures = [pool.submit(run_variant, self.ctx, s) for s in specs]
-                for f in as_completed(futures):
-                    if f.exception() is None:
-                        pace.done(f.result())
-                return [f.result() for f in futures], jobs  # a failure said in the variants' order
+                return run_on_pool(pool, jobs, self.ctx, specs, pace, self.schedule == "variants"), jobs
         return [pace.done(run_variant(self.ctx, s)) for s in specs], jobs
 
     def _gcp_record(self) -> dict[str, Any] | None:
@@ -281,6 +284,123 @@ def run_variant(ctx: StageContext, spec: VariantSpec) -> dict[str, Any]:
     runs = S.run_steps(ctx, spec, S.plan(ctx, spec))
     return variant_results(ctx, spec, runs, time.perf_counter() - t0)
 
+
+
+#: the collection of a variant's results, the last step of its plan on a pool
+COLLECT = "collect"
+
+
+def run_on_pool(pool: Executor, jobs: int, ctx: StageContext, specs: list[VariantSpec], pace: Pace,
+                by_variant: bool = False) -> list[dict[str, Any]]:
+    """Every step of every variant on a local pool of ``jobs`` processes,
+    each as soon as the steps it needs are done: of the steps ready to run,
+    that of the variant with the most steps left (the longest chain first),
+    so that three variants on two processes share both to the end instead
+    of the third running alone; a variant's seeds map at once. The steps
+    are those of a variant run in one process, with the same options and
+    seeds, so the results are too (``tests/test_schedule.py``).
+    ``by_variant`` runs each variant whole in one process instead, as
+    until 24 December (what ``benchmarks/bench_schedule.py`` compares).
+    Results in the variants' order; a variant that failed is said after
+    the others have finished, the first in that order."""
+    if by_variant:
+        futures = [pool.submit(run_variant, ctx, s) for s in specs]
+        for f in as_completed(futures):
+            if f.exception() is None:
+                pace.done(f.result())
+        return [f.result() for f in futures]  # a failure said in the variants' order
+    level = int(pycolmap.logging.minloglevel)
+    queue = StepQueue(ctx, specs)
+    running: dict[Future, tuple[VariantSpec, S.Step]] = {}
+    while True:
+        while len(running) < jobs and (taken := queue.take()) is not None:
+            spec, step, deps = taken
+            if queue.starting(spec):
+                ctx.log(f"[{spec.name}] {spec.kind}" + (f": {spec.pipeline}" if spec.pipeline else
+                                                       f", SIFT peak threshold {spec.peak_threshold:g}"))
+                ctx.ws.variant(spec.name).root.mkdir(parents=True, exist_ok=True)
+            if step.key == COLLECT:
+                running[pool.submit(_collect_task, ctx, spec, list(deps), *deps.values())] = (spec, step)
+            else:
+                running[pool.submit(_step_task, ctx, level, spec, step, *deps.values())] = (spec, step)
+        if not running:
+            break
+        for f in wait(running, return_when=FIRST_COMPLETED).done:
+            spec, step = running.pop(f)
+            if (e := f.exception()) is not None:
+                if isinstance(e, BrokenProcessPool):
+                    raise e
+                queue.failed(spec, e)
+            elif step.key == COLLECT:
+                queue.collected(spec, pace.done(f.result()))
+            else:
+                queue.finished(spec, step, f.result())
+    return queue.results()
+
+
+class StepQueue:
+    """The steps of the variants still to run, and of those that are
+    ready (every step they need has finished) the one to run next: that of
+    the variant with the most steps left, the earlier variant on a tie; a
+    variant's last step is ``collect``, once nothing else of it runs."""
+
+    def __init__(self, ctx: StageContext | None, specs: list[VariantSpec],
+                 plans: dict[str, list[S.Step]] | None = None):
+        self.specs = specs
+        plans = plans if plans is not None else {s.name: S.plan(ctx, s) for s in specs}
+        self.todo = {s.name: list(plans[s.name]) + [S.Step(COLLECT, COLLECT, None, ())] for s in specs}
+        self.runs: dict[str, dict[str, Any]] = {s.name: {} for s in specs}
+        self.busy = {s.name: 0 for s in specs}
+        self.started: set[str] = set()
+        self.errors: dict[str, BaseException] = {}
+        self.done: dict[str, dict[str, Any]] = {}
+
+    def take(self) -> tuple[VariantSpec, S.Step, dict[str, Any]] | None:
+        """The next step to run with the runs it needs by key (every run of
+        the variant for ``collect``), marked running; None if none is ready."""
+        best = None
+        for i, spec in enumerate(self.specs):
+            todo, runs = self.todo[spec.name], self.runs[spec.name]
+            if spec.name in self.errors or not todo or (best is not None and best[0] <= -len(todo)):
+                continue
+            for step in todo:
+                if (step.key == COLLECT and len(todo) == 1 and not self.busy[spec.name]) or \
+                        (step.key != COLLECT and all(k in runs for k in step.needs)):
+                    best = (-len(todo), i, spec, step)
+                    break
+        if best is None:
+            return None
+        _, _, spec, step = best
+        self.todo[spec.name].remove(step)
+        self.busy[spec.name] += 1
+        runs = self.runs[spec.name]
+        return spec, step, dict(runs) if step.key == COLLECT else {k: runs[k] for k in step.needs}
+
+    def starting(self, spec: VariantSpec) -> bool:
+        """Whether this is the variant's first step taken (once per variant)."""
+        first = spec.name not in self.started
+        self.started.add(spec.name)
+        return first
+
+    def finished(self, spec: VariantSpec, step: S.Step, run: Any) -> None:
+        self.busy[spec.name] -= 1
+        self.runs[spec.name][step.key] = run
+
+    def failed(self, spec: VariantSpec, error: BaseException) -> None:
+        self.busy[spec.name] -= 1
+        self.errors.setdefault(spec.name, error)
+
+    def collected(self, spec: VariantSpec, result: dict[str, Any]) -> None:
+        self.busy[spec.name] -= 1
+        self.done[spec.name] = result
+
+    def results(self) -> list[dict[str, Any]]:
+        """The variants' results in their order; the first failure in that
+        order raised instead, once every variant has finished or failed."""
+        for spec in self.specs:
+            if spec.name in self.errors:
+                raise self.errors[spec.name]
+        return [self.done[s.name] for s in self.specs]
 
 
 def _step_task(ctx: StageContext, level: int, spec: VariantSpec, step: S.Step, *deps: StageRun) -> StageRun:

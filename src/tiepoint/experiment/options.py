@@ -51,7 +51,7 @@ class ExperimentOptions:
     colours: str = option("original", "point colours of enhanced variants: from the original images or the enhanced "
                           "ones", choices=("original", "enhanced"))
     jpeg_quality: int = 95
-    jobs: int = 0  # variants reconstructed at once, each in its own process (0: one per core)
+    jobs: int = 0  # processes the variants' steps run on at once (0: one per core)
     gcp: Path | None = None  # OpenDroneMap gcp_list.txt: georeference every variant, measure check points
     check: list[str] | None = None  # explicit check point names
     check_auto: str = "corners"  # or "spread"
