@@ -146,6 +146,40 @@ def test_kill_9_of_the_main_process_leaves_no_workers_and_a_rerun_is_right(surve
 
 
 @pytest.mark.slow
+def test_ctrl_c_is_one_line_exit_130_leaves_no_workers_and_a_rerun_is_right(survey, tmp_path, experiment):
+    """Ctrl-C at a terminal (SIGINT to the whole process group) while the
+    pool's workers are in COLMAP: exit 130 with one line, not a traceback
+    (it was a KeyboardInterrupt traceback, exit -2), no process left, and
+    the rerun resumes to the right results."""
+    _, _, v = experiment
+    ws = tmp_path / "ws"
+    cmd = [sys.executable, "-m", "tiepoint", "compare", str(survey.dark), str(ws), "--methods", "clahe",
+           "--threshold", "0.002", "--no-report", "--jobs", "2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    deadline = time.time() + 120
+    while time.time() < deadline and not list(ws.glob("variants/*/database*.db")):
+        time.sleep(0.05)
+    workers = [p for p in _group(proc.pid) if p != proc.pid]
+    assert workers, "no worker processes were seen"
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines()[-1] == ("tiepoint: interrupted; what was finished is kept: run the same "
+                                            "command again to resume")
+    assert "Traceback" not in err
+    deadline = time.time() + 15
+    while time.time() < deadline and _alive(workers):
+        time.sleep(0.1)
+    assert not _alive(workers), "workers outlived the interrupted run"
+    rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert rerun.returncode == 0, rerun.stderr
+    doc = {x["name"]: x for x in json.loads((ws / "results.json").read_text())["variants"]}
+    for name in ("original", "clahe", "sift-0.002"):
+        assert doc[name]["points3D"] == v[name]["points3D"], name
+
+
+@pytest.mark.slow
 def test_kill_9_of_one_worker_is_one_line_and_a_rerun_is_right(survey, tmp_path, experiment):
     """A worker killed (as the kernel's out-of-memory killer would): exit 1
     with one line, not a traceback, and the rerun resumes to the right

@@ -75,3 +75,30 @@ def test_a_track_limit_past_colmaps_integers_is_refused_with_its_flag(tmp_path, 
 def test_a_track_limit_that_is_not_a_count_is_refused(bad):
     with pytest.raises(ValueError, match="global_tracks"):
         SfmOptions(global_tracks=bad)
+
+
+def test_mapping_while_another_connection_holds_the_database_writes_nothing_to_it(experiment, survey, tmp_path):
+    """Steps of one variant run at once (its seeds, its track statistics),
+    and two SQLite connections opening one database at the same moment can
+    fail ("No registered database factory succeeded", met in the suite
+    when the pool first ran steps at once). Mapping works on a copy of its
+    own: with another connection holding the database's write lock, the
+    incremental mapper maps the same model the experiment did (before the
+    copy, COLMAP's open of the locked database failed)."""
+    import shutil
+    import sqlite3
+
+    ws, _, v = experiment
+    db = tmp_path / "database.db"
+    shutil.copyfile(ws / "variants" / "original" / "database.db", db)
+    before = db.read_bytes()
+    holder = sqlite3.connect(db, timeout=0)
+    holder.execute("BEGIN EXCLUSIVE")
+    try:
+        models = R.mapping(db, survey.dark, tmp_path / "sparse", SfmOptions(), 0, "incremental")
+    finally:
+        holder.rollback()
+        holder.close()
+    assert models[0].num_reg_images() == v["original"]["registered"]
+    assert models[0].num_points3D() == v["original"]["points3D"]
+    assert db.read_bytes() == before

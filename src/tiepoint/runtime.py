@@ -31,6 +31,10 @@ except ImportError:  # pragma: no cover - Windows: no advisory locks, the folder
     fcntl = None  # type: ignore[assignment]
 
 
+#: what a command says when Ctrl-C stops it (exit status 130): what it wrote is whole, and a rerun resumes
+INTERRUPTED = "interrupted; what was finished is kept: run the same command again to resume"
+
+
 class FolderInUse(Exception):
     """Another run holds the folder; the message says which one."""
 

@@ -117,9 +117,8 @@ def add_camera_model(p: argparse.ArgumentParser | argparse._ArgumentGroup) -> No
 def add_sfm_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("reconstruction (pycolmap, the same for every variant)")
     add_fields(g, SfmOptions)
-    g.add_argument("--jobs", type=JOBS, default=0, help="processes the variants' stages run on at once, each stage "
-                   "as soon as those it needs are done; 0: one per core (never more than the cores, nor than "
-                   "the memory holds)")
+    g.add_argument("--jobs", type=JOBS, default=0, help="processes the variants' stages run on, 0: one per core "
+                   "(never more than the cores, the memory holds, or the variants times the seeds)")
     g.add_argument("--quality", type=QUALITY, default=95, help="JPEG quality of enhanced images, 1-100")
     g.add_argument("--verbose", action="store_true", help="show COLMAP's own log")
 

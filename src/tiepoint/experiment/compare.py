@@ -156,16 +156,17 @@ class Experiment:
         return doc
 
     def _variants(self, specs: list[VariantSpec]) -> tuple[list[dict[str, Any]], int]:
-        """Every variant's results, and how many ran at once: as steps on a
-        Dask cluster, one variant per process, or one after the other."""
+        """Every variant's results, and how many processes ran at once: as
+        steps on a Dask cluster, step by step on a local pool
+        (:func:`run_on_pool`), or one variant after the other here."""
         if self.opts.scheduler is not None:
             return self._run_dask(specs), len(specs)
         at_most = len(specs) * (self.opts.repeats if self.schedule == "steps" else 1)  # the seeds map at once
         jobs = pool_size(self.opts.jobs, at_most, VARIANT_MEMORY)
-        pace = Pace(len(specs), jobs, self.log)
         if jobs > 1:
             with process_pool(jobs, colmap_log=int(pycolmap.logging.minloglevel)) as pool:
-                return run_on_pool(pool, jobs, self.ctx, specs, pace, self.schedule == "variants"), jobs
+                return run_on_pool(pool, jobs, self.ctx, specs, self.schedule == "variants"), jobs
+        pace = Pace(len(specs), jobs, self.log)
         return [pace.done(run_variant(self.ctx, s)) for s in specs], jobs
 
     def _gcp_record(self) -> dict[str, Any] | None:
@@ -290,70 +291,92 @@ def run_variant(ctx: StageContext, spec: VariantSpec) -> dict[str, Any]:
 COLLECT = "collect"
 
 
-def run_on_pool(pool: Executor, jobs: int, ctx: StageContext, specs: list[VariantSpec], pace: Pace,
+def run_on_pool(pool: Executor, jobs: int, ctx: StageContext, specs: list[VariantSpec],
                 by_variant: bool = False) -> list[dict[str, Any]]:
     """Every step of every variant on a local pool of ``jobs`` processes,
     each as soon as the steps it needs are done: of the steps ready to run,
-    that of the variant with the most steps left (the longest chain first),
-    so that three variants on two processes share both to the end instead
-    of the third running alone; a variant's seeds map at once. The steps
+    that of the variant with the most steps not yet started
+    (:class:`StepQueue`), so that the third of three variants on two
+    processes starts when the first's extraction ends instead of running
+    alone after the others, and a variant's seeds map at once.  The steps
     are those of a variant run in one process, with the same options and
-    seeds, so the results are too (``tests/test_schedule.py``).
+    seeds, so the results are too (``tests/test_schedule.py``).  A step
+    that ran a minute or more, and each variant as it finishes, says the
+    time left at the pace of the steps done (:class:`StepPace`).
     ``by_variant`` runs each variant whole in one process instead, as
-    until 24 December (what ``benchmarks/bench_schedule.py`` compares).
+    until 24 December (``bench_survey_scale.py --configs by-variant``).
     Results in the variants' order; a variant that failed is said after
     the others have finished, the first in that order."""
     if by_variant:
+        pace = Pace(len(specs), jobs, ctx.log)
         futures = [pool.submit(run_variant, ctx, s) for s in specs]
         for f in as_completed(futures):
             if f.exception() is None:
                 pace.done(f.result())
         return [f.result() for f in futures]  # a failure said in the variants' order
     level = int(pycolmap.logging.minloglevel)
-    queue = StepQueue(ctx, specs)
-    running: dict[Future, tuple[VariantSpec, S.Step]] = {}
+    queue, pace = StepQueue(ctx, specs), StepPace(jobs)
+    running: dict[Future, tuple[VariantSpec, S.Step, float]] = {}
     while True:
         while len(running) < jobs and (taken := queue.take()) is not None:
             spec, step, deps = taken
             if queue.starting(spec):
                 ctx.log(f"[{spec.name}] {spec.kind}" + (f": {spec.pipeline}" if spec.pipeline else
                                                        f", SIFT peak threshold {spec.peak_threshold:g}"))
-                ctx.ws.variant(spec.name).root.mkdir(parents=True, exist_ok=True)
-            if step.key == COLLECT:
-                running[pool.submit(_collect_task, ctx, spec, list(deps), *deps.values())] = (spec, step)
-            else:
-                running[pool.submit(_step_task, ctx, level, spec, step, *deps.values())] = (spec, step)
+            task = (_collect_task, ctx, spec, list(deps)) if step.key == COLLECT else (_step_task, ctx, level, spec,
+                                                                                         step)
+            running[pool.submit(*task, *deps.values())] = (spec, step, time.perf_counter())
         if not running:
             break
         for f in wait(running, return_when=FIRST_COMPLETED).done:
-            spec, step = running.pop(f)
+            spec, step, _ = running.pop(f)
             if (e := f.exception()) is not None:
-                if isinstance(e, BrokenProcessPool):
-                    raise e
-                queue.failed(spec, e)
-            elif step.key == COLLECT:
-                queue.collected(spec, pace.done(f.result()))
+                if isinstance(e, BrokenProcessPool) or not isinstance(e, Exception):
+                    raise e  # a worker killed, or interrupted: the run ends here
+                queue.failed(spec, step, e)
+                continue
+            if step.key == COLLECT:
+                queue.collected(spec, f.result())
+                said = f"  {spec.name} done ({len(queue.done)} of {len(specs)} variants)"
             else:
-                queue.finished(spec, step, f.result())
+                run = f.result()
+                queue.finished(spec, step, run)
+                pace.add(step, run)
+                if run.ran < PACE_STEP:
+                    continue
+                said = f"  {spec.name}: {step.key} done ({queue.steps_done} of {queue.steps} steps)"
+            left = pace.left(queue, running.values(), time.perf_counter())
+            ctx.log(said + (f": about {duration(left)} left at this pace" if left else ""))
     return queue.results()
+
+
+#: a step that ran this many seconds says how long the run has left (every variant does as it finishes)
+PACE_STEP = 60.0
 
 
 class StepQueue:
     """The steps of the variants still to run, and of those that are
     ready (every step they need has finished) the one to run next: that of
-    the variant with the most steps left, the earlier variant on a tie; a
-    variant's last step is ``collect``, once nothing else of it runs."""
+    the variant with the most steps not yet started, the earlier variant on
+    a tie; a variant's last step is ``collect``, given its runs in the
+    plan's order once nothing else of it runs.  A variant with a failed
+    step starts nothing more."""
 
     def __init__(self, ctx: StageContext | None, specs: list[VariantSpec],
                  plans: dict[str, list[S.Step]] | None = None):
         self.specs = specs
-        plans = plans if plans is not None else {s.name: S.plan(ctx, s) for s in specs}
-        self.todo = {s.name: list(plans[s.name]) + [S.Step(COLLECT, COLLECT, None, ())] for s in specs}
+        self.plans = plans if plans is not None else {s.name: S.plan(ctx, s) for s in specs}
+        self.todo = {s.name: list(self.plans[s.name]) + [S.Step(COLLECT, COLLECT, None, ())] for s in specs}
+        self.steps = sum(len(p) for p in self.plans.values())
         self.runs: dict[str, dict[str, Any]] = {s.name: {} for s in specs}
         self.busy = {s.name: 0 for s in specs}
         self.started: set[str] = set()
-        self.errors: dict[str, BaseException] = {}
+        self.errors: dict[str, dict[str, BaseException]] = {}
         self.done: dict[str, dict[str, Any]] = {}
+
+    @property
+    def steps_done(self) -> int:
+        return sum(len(r) for r in self.runs.values())
 
     def take(self) -> tuple[VariantSpec, S.Step, dict[str, Any]] | None:
         """The next step to run with the runs it needs by key (every run of
@@ -374,7 +397,8 @@ class StepQueue:
         self.todo[spec.name].remove(step)
         self.busy[spec.name] += 1
         runs = self.runs[spec.name]
-        return spec, step, dict(runs) if step.key == COLLECT else {k: runs[k] for k in step.needs}
+        keys = [s.key for s in self.plans[spec.name]] if step.key == COLLECT else step.needs
+        return spec, step, {k: runs[k] for k in keys}
 
     def starting(self, spec: VariantSpec) -> bool:
         """Whether this is the variant's first step taken (once per variant)."""
@@ -386,26 +410,58 @@ class StepQueue:
         self.busy[spec.name] -= 1
         self.runs[spec.name][step.key] = run
 
-    def failed(self, spec: VariantSpec, error: BaseException) -> None:
+    def failed(self, spec: VariantSpec, step: S.Step, error: BaseException) -> None:
         self.busy[spec.name] -= 1
-        self.errors.setdefault(spec.name, error)
+        self.errors.setdefault(spec.name, {})[step.key] = error
 
     def collected(self, spec: VariantSpec, result: dict[str, Any]) -> None:
         self.busy[spec.name] -= 1
         self.done[spec.name] = result
 
     def results(self) -> list[dict[str, Any]]:
-        """The variants' results in their order; the first failure in that
-        order raised instead, once every variant has finished or failed."""
+        """The variants' results in their order; once every variant has
+        finished or failed, the first failure in that order raised instead
+        (of a variant's failed steps, the first in its plan, as one process
+        running the plan in order would have met it)."""
         for spec in self.specs:
             if spec.name in self.errors:
-                raise self.errors[spec.name]
+                errors = self.errors[spec.name]
+                raise next(errors[s.key] for s in self.plans[spec.name] + [S.Step(COLLECT, COLLECT, None, ())]
+                           if s.key in errors)
         return [self.done[s.name] for s in self.specs]
 
 
+class StepPace:
+    """The time a pool's run has left: every step not yet finished at the
+    mean recorded seconds of the finished steps of its stage (a running one
+    less the time it has run), over the ``jobs`` processes; None until
+    every stage still to run has a finished step to go by."""
+
+    def __init__(self, jobs: int):
+        self.jobs = max(1, jobs)
+        self.seconds: dict[str, list[float]] = {}
+
+    def add(self, step: S.Step, run: StageRun) -> None:
+        self.seconds.setdefault(step.stage, []).append(run.seconds)
+
+    def left(self, queue: StepQueue, running: Any, now: float) -> float | None:
+        pace = {k: sum(v) / len(v) for k, v in self.seconds.items()}
+        todo = [(st, 0.0) for name, steps in queue.todo.items() if name not in queue.errors for st in steps]
+        todo += [(st, now - t0) for _, st, t0 in running]
+        total = 0.0
+        for st, ran in todo:
+            if st.key == COLLECT:
+                continue
+            if st.stage not in pace:
+                return None
+            total += max(pace[st.stage] - ran, 0.0)
+        return total / self.jobs
+
+
 def _step_task(ctx: StageContext, level: int, spec: VariantSpec, step: S.Step, *deps: StageRun) -> StageRun:
-    """One step of one variant (a Dask task)."""
+    """One step of one variant (a task of a local pool or of Dask)."""
     pycolmap.logging.minloglevel = level
+    ctx.ws.variant(spec.name).root.mkdir(parents=True, exist_ok=True)
     return S.run_step(ctx, spec, step, *deps)
 
 

@@ -349,7 +349,7 @@ def tables_markdown(doc: dict[str, Any]) -> str:
     sec = {k: number(t.get(k, 0.0), 1) for k in ("wall_seconds", "busy_seconds", "colmap_seconds", "enhance_seconds",
                                                  "georeference_seconds", "dense_seconds", "other_seconds")}
     lines += ["", "## Where the time went", "",
-              f"Wall time {sec['wall_seconds']} s with {t['jobs']} variant(s) at a time; of "
+              f"Wall time {sec['wall_seconds']} s on {t['jobs']} process(es) at once; of "
               f"{sec['busy_seconds']} s of work, COLMAP took {sec['colmap_seconds']} s, the enhancement "
               f"{sec['enhance_seconds']} s, georeferencing with DSM and orthophoto {sec['georeference_seconds']} s, "
               + (f"the dense stage {sec['dense_seconds']} s, " if t.get("dense_seconds") else "")

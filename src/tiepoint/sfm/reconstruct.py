@@ -519,9 +519,12 @@ def mapping(database: Path, image_dir: Path, out_dir: Path, opts: SfmOptions, se
     pycolmap.set_random_seed(seed)
     raw = out_dir / ".colmap"
     raw.mkdir()
+    # a copy of its own: the global mapper's view-graph calibration rewrites the database, and the steps of a
+    # variant that run at once (its other seeds, its track statistics) open the original; two SQLite
+    # connections opening one database at once can fail ("No registered database factory succeeded")
+    db = raw / "database.db"
+    shutil.copyfile(database, db)
     if mapper == "global":
-        db = raw / "database.db"  # view-graph calibration rewrites the database: work on a copy
-        shutil.copyfile(database, db)
         recs = _global(db, image_dir, raw, opts, seed)
     elif mapper == "hierarchical":
         ho = pycolmap.HierarchicalPipelineOptions()
@@ -529,13 +532,13 @@ def mapping(database: Path, image_dir: Path, out_dir: Path, opts: SfmOptions, se
         ho.incremental_options.num_threads = opts.threads
         ho.incremental_options.min_model_size = opts.min_model_size
         ho.num_workers = 1
-        recs = pycolmap.hierarchical_mapping(database, image_dir, raw, options=ho)
+        recs = pycolmap.hierarchical_mapping(db, image_dir, raw, options=ho)
     else:
         mo = pycolmap.IncrementalPipelineOptions()
         mo.random_seed = seed
         mo.num_threads = opts.threads
         mo.min_model_size = opts.min_model_size
-        recs = pycolmap.incremental_mapping(database, image_dir, raw, options=mo)
+        recs = pycolmap.incremental_mapping(db, image_dir, raw, options=mo)
     models = largest_first(recs.values())
     shutil.rmtree(raw)
     for i, r in enumerate(models):
