@@ -289,3 +289,4 @@ def test_every_library_error_has_its_exit_status_in_one_place():
     assert [exit_status(e("x")) for e in twos] == [2] * len(twos)
     assert [exit_status(e("x")) for e in ones] == [1] * len(ones)
     assert exit_status(KeyError("x")) is None and exit_status(TypeError("x")) is None
+    assert exit_status(KeyboardInterrupt()) == 130  # Ctrl-C: one line, exit 130, not a traceback

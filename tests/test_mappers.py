@@ -77,28 +77,35 @@ def test_a_track_limit_that_is_not_a_count_is_refused(bad):
         SfmOptions(global_tracks=bad)
 
 
-def test_mapping_while_another_connection_holds_the_database_writes_nothing_to_it(experiment, survey, tmp_path):
+def test_mapping_while_another_process_holds_the_database_writes_nothing_to_it(experiment, survey, tmp_path):
     """Steps of one variant run at once (its seeds, its track statistics),
-    and two SQLite connections opening one database at the same moment can
-    fail ("No registered database factory succeeded", met in the suite
-    when the pool first ran steps at once). Mapping works on a copy of its
-    own: with another connection holding the database's write lock, the
-    incremental mapper maps the same model the experiment did (before the
-    copy, COLMAP's open of the locked database failed)."""
+    and COLMAP opening a database another process holds fails ("No
+    registered database factory succeeded", met in the suite when the pool
+    first ran steps at once). With another process holding the database's
+    write lock, COLMAP's own open of it fails (so the test reproduces the
+    contention), and the mapping, on a copy of its own, maps the model the
+    experiment did and leaves the database's bytes as they were (COLMAP's
+    open rewrites its header)."""
     import shutil
-    import sqlite3
+    import subprocess
+    import sys
+
+    import pycolmap
 
     ws, _, v = experiment
     db = tmp_path / "database.db"
     shutil.copyfile(ws / "variants" / "original" / "database.db", db)
     before = db.read_bytes()
-    holder = sqlite3.connect(db, timeout=0)
-    holder.execute("BEGIN EXCLUSIVE")
+    holder = subprocess.Popen([sys.executable, "-c", "import sqlite3, sys; c = sqlite3.connect(sys.argv[1]); "
+                               "c.execute('BEGIN EXCLUSIVE'); print('held', flush=True); sys.stdin.read()", str(db)],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(Exception):
+            pycolmap.Database.open(db)
         models = R.mapping(db, survey.dark, tmp_path / "sparse", SfmOptions(), 0, "incremental")
     finally:
-        holder.rollback()
-        holder.close()
+        holder.communicate("", timeout=30)
     assert models[0].num_reg_images() == v["original"]["registered"]
     assert models[0].num_points3D() == v["original"]["points3D"]
     assert db.read_bytes() == before

@@ -137,23 +137,18 @@ def test_the_failure_said_is_the_first_in_the_variants_order_then_the_plans():
         q.results()
 
 
-def test_the_time_left_by_the_pace_of_each_stage():
-    """Three variants of extract 2 s, match 4 s, map 2 s on two processes
-    (the first test's schedule): no estimate while a stage still to run has
-    no finished step (before 10 s no map has finished); at 10 s, a's map
-    done, b's and c's maps just started, 2 s each at the maps' pace: 4 s of
-    work over 2 processes, 2 s left, and the run ends at 12 s."""
-    specs = _specs("a", "b", "c")
-    q = StepQueue(None, specs, {s.name: _chain("extract", "match", "map") for s in specs})
-    pace, seconds = StepPace(2), {"extract": 2.0, "match": 4.0, "map": 2.0}
+def _time_left(specs, plans, seconds, slots):
+    """Runs the queue on a simulated clock, a StepPace beside it: (time,
+    step, the time left said as it finished) for every step."""
+    q, pace = StepQueue(None, specs, plans), StepPace(slots)
     clock, running, said = 0.0, [], []
     while True:
-        while len(running) < 2 and (taken := q.take()) is not None:
+        while len(running) < slots and (taken := q.take()) is not None:
             spec, step, _ = taken
-            heapq.heappush(running, (clock + seconds.get(step.stage, 0.0), clock, spec.name, spec, step))
+            heapq.heappush(running, (clock + seconds.get(step.stage, 0.0), clock, spec.name, step.key, spec, step))
         if not running:
-            break
-        clock, _, _, spec, step = heapq.heappop(running)
+            return said
+        clock, _, _, _, spec, step = heapq.heappop(running)
         if step.key == COLLECT:
             q.collected(spec, {})
             continue
@@ -161,7 +156,30 @@ def test_the_time_left_by_the_pace_of_each_stage():
         q.finished(spec, step, run)
         pace.add(step, run)
         said.append((clock, f"{spec.name}/{step.key}",
-                     pace.left(q, [(sp, st, t0) for _, t0, _, sp, st in running], clock)))
+                     pace.left(q, [(sp, st, t0) for _, t0, _, _, sp, st in running], clock)))
+
+
+def test_the_time_left_is_never_less_than_the_longest_chain():
+    """One variant, extract 100 s, match 100 s, three mapping seeds of
+    300 s on two processes: two seeds map from 200 to 500 s, the third
+    from 500 to 800 s. When the first seed ends at 500, 300 s of work over
+    two processes would say 150 s; the third seed alone takes 300."""
+    specs = _specs("a")
+    plans = {"a": _chain("extract", "match") + [S.Step(f"map-{i}", "map", i, ("match",)) for i in range(3)]}
+    said = _time_left(specs, plans, {"extract": 100.0, "match": 100.0, "map": 300.0}, 2)
+    assert [x for x in said if x[2] is not None] == [(500.0, "a/map-0", 300.0), (500.0, "a/map-1", 300.0),
+                                                    (800.0, "a/map-2", 0.0)]
+
+
+def test_the_time_left_by_the_pace_of_each_stage():
+    """Three variants of extract 2 s, match 4 s, map 2 s on two processes
+    (the first test's schedule): no estimate while a stage still to run has
+    no finished step (before 10 s no map has finished); at 10 s, a's map
+    done, b's and c's maps about to start, 2 s each at the maps' pace: 4 s of
+    work over 2 processes, 2 s left, and the run ends at 12 s."""
+    specs = _specs("a", "b", "c")
+    said = _time_left(specs, {s.name: _chain("extract", "match", "map") for s in specs},
+                      {"extract": 2.0, "match": 4.0, "map": 2.0}, 2)
     assert [x for x in said if x[2] is not None] == [(10.0, "a/map", 2.0), (12.0, "b/map", 0.0),
                                                     (12.0, "c/map", 0.0)]
 

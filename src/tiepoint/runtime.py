@@ -312,6 +312,9 @@ def _start_worker(level: int | None, initializer, initargs: tuple) -> None:
 
     die_with_starter()
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # after pycolmap's import, which installs glog's handler
+    # Ctrl-C reaches the whole process group: a worker ends at once and quietly (an idle one would print a
+    # KeyboardInterrupt traceback, a busy one finish its COLMAP call first); the run says it in one line
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
     if level is not None:
         pycolmap.logging.minloglevel = level
     if initializer is not None:

@@ -32,7 +32,7 @@ COMMANDS = (images, compare, dense, georeference, demo)
 def build_parser() -> argparse.ArgumentParser:
     p = Parser(prog="tiepoint", formatter_class=HelpFormatter, description="Enhance dark, hazy or low-contrast "
                "survey images for Structure-from-Motion, and measure whether it helped.",
-               epilog="exit status: 0 done, 1 the work failed, 2 the command line cannot run as given, 130 stopped")
+               epilog="exit status: 0 done, 1 the work failed, 2 the command line cannot run as given, 130 Ctrl-C")
     p.add_argument("--version", action="version", version=f"tiepoint {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
     for module in COMMANDS:

@@ -434,8 +434,10 @@ class StepQueue:
 class StepPace:
     """The time a pool's run has left: every step not yet finished at the
     mean recorded seconds of the finished steps of its stage (a running one
-    less the time it has run), over the ``jobs`` processes; None until
-    every stage still to run has a finished step to go by."""
+    less the time it has run), over the ``jobs`` processes, but never less
+    than the longest chain of steps one variant still has to run one after
+    the other; None until every stage still to run has a finished step to
+    go by.  Steps a resumed run will find done count in full."""
 
     def __init__(self, jobs: int):
         self.jobs = max(1, jobs)
@@ -446,16 +448,22 @@ class StepPace:
 
     def left(self, queue: StepQueue, running: Any, now: float) -> float | None:
         pace = {k: sum(v) / len(v) for k, v in self.seconds.items()}
-        todo = [(st, 0.0) for name, steps in queue.todo.items() if name not in queue.errors for st in steps]
-        todo += [(st, now - t0) for _, st, t0 in running]
-        total = 0.0
-        for st, ran in todo:
-            if st.key == COLLECT:
+        ran = {(spec.name, st.key): now - t0 for spec, st, t0 in running}
+        total, chain = 0.0, 0.0
+        for spec in queue.specs:
+            if spec.name in queue.errors:
                 continue
-            if st.stage not in pace:
-                return None
-            total += max(pace[st.stage] - ran, 0.0)
-        return total / self.jobs
+            ends: dict[str, float] = {}  # when each step not yet finished would end, from now
+            for st in queue.plans[spec.name]:
+                if st.key in queue.runs[spec.name]:
+                    continue
+                if st.stage not in pace:
+                    return None
+                own = max(pace[st.stage] - ran.get((spec.name, st.key), 0.0), 0.0)
+                total += own
+                ends[st.key] = own + max((ends.get(k, 0.0) for k in st.needs), default=0.0)
+            chain = max([chain, *ends.values()])
+        return max(total / self.jobs, chain)
 
 
 def _step_task(ctx: StageContext, level: int, spec: VariantSpec, step: S.Step, *deps: StageRun) -> StageRun:

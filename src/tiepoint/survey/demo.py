@@ -57,8 +57,8 @@ class DemoOptions:
     seed: int = option(0, "seed of the rendering and of COLMAP", valid=Range(0, 2**32 - 1))
     render_only: bool = option(False, "render the survey into WORKSPACE/survey and stop (for tiepoint compare with "
                                "options of your own)")
-    jobs: int = option(0, "processes the variants' stages run on (and images rendered at once on the procedural terrain), 0: one per "
-                       "core", valid=Range(0))
+    jobs: int = option(0, "processes the variants' stages run on (and images rendered at once on the procedural "
+                       "terrain), 0: one per core", valid=Range(0))
     dense: bool = option(False, "also dense clouds and Poisson meshes for every variant (DSMs from the dense "
                          "clouds)")
 
