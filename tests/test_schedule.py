@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import heapq
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -22,23 +23,30 @@ def _chain(*keys: str) -> list[S.Step]:
     return [S.Step(k, k, None, (keys[i - 1],) if i else ()) for i, k in enumerate(keys)]
 
 
-def _simulate(queue: StepQueue, seconds: dict[str, float], slots: int) -> tuple[float, list[tuple[float, str]]]:
+def _simulate(queue: StepQueue, seconds: dict[str, float], slots: int,
+              pace: StepPace | None = None) -> tuple[float, list[tuple[float, str]], list[tuple[float, str, Any]]]:
     """Runs the queue on ``slots`` simulated processes, each step taking
-    ``seconds[stage]``: the time the last one ends and when each started."""
-    clock, running, started = 0.0, [], []
+    ``seconds[stage]``: the time the last one ends, when each started, and
+    with ``pace`` beside it the time left it says as each step finishes."""
+    clock, running, started, said = 0.0, [], [], []
     while True:
         while len(running) < slots and (taken := queue.take()) is not None:
             spec, step, _ = taken
             queue.starting(spec)
             started.append((clock, f"{spec.name}/{step.key}"))
-            heapq.heappush(running, (clock + seconds.get(step.stage, 0.0), len(started), spec, step))
+            heapq.heappush(running, (clock + seconds.get(step.stage, 0.0), len(started), clock, spec, step))
         if not running:
-            return clock, started
-        clock, _, spec, step = heapq.heappop(running)
+            return clock, started, said
+        clock, _, _, spec, step = heapq.heappop(running)
         if step.key == COLLECT:
             queue.collected(spec, {"name": spec.name})
-        else:
-            queue.finished(spec, step, step.key)
+            continue
+        run = StageRun(step.key, {"fingerprint": "x", "seconds": seconds[step.stage]}, 0.0)
+        queue.finished(spec, step, run)
+        if pace is not None:
+            pace.add(step, run)
+            said.append((clock, f"{spec.name}/{step.key}",
+                         pace.left(queue, [(sp, st, t0) for _, _, t0, sp, st in running], clock)))
 
 
 def _specs(*names: str) -> list[VariantSpec]:
@@ -56,7 +64,7 @@ def test_three_variants_on_two_processes_share_both_to_the_end():
     12 the three collections."""
     specs = _specs("a", "b", "c")
     plans = {s.name: _chain("extract", "match", "map") for s in specs}
-    end, started = _simulate(StepQueue(None, specs, plans), {"extract": 2, "match": 4, "map": 2}, 2)
+    end, started, _ = _simulate(StepQueue(None, specs, plans), {"extract": 2, "match": 4, "map": 2}, 2)
     assert end == 12.0
     assert started == [(0.0, "a/extract"), (0.0, "b/extract"), (2.0, "c/extract"), (2.0, "a/match"),
                        (4.0, "b/match"), (6.0, "c/match"), (8.0, "a/map"), (10.0, "b/map"), (10.0, "c/map"),
@@ -68,7 +76,7 @@ def test_one_variant_per_process_is_what_the_queue_replaces():
     variant whole in one process amounts to) take 16 s on two processes,
     the third alone from 8 s: the baseline of the test above."""
     specs = _specs("a", "b", "c")
-    end, started = _simulate(StepQueue(None, specs, {s.name: _chain("variant") for s in specs}), {"variant": 8}, 2)
+    end, started, _ = _simulate(StepQueue(None, specs, {s.name: _chain("variant") for s in specs}), {"variant": 8}, 2)
     assert end == 16.0 and started[2] == (8.0, "c/variant")
 
 
@@ -80,7 +88,7 @@ def test_a_variants_seeds_map_at_once_and_collect_waits_for_all():
     specs = _specs("a")
     plans = {"a": [S.Step("match", "match", None, ()), S.Step("map-0", "map0", 0, ("match",)),
                    S.Step("map-1", "map1", 1, ("match",))]}
-    end, started = _simulate(StepQueue(None, specs, plans), {"match": 3, "map0": 5, "map1": 7}, 2)
+    end, started, _ = _simulate(StepQueue(None, specs, plans), {"match": 3, "map0": 5, "map1": 7}, 2)
     assert started == [(0.0, "a/match"), (3.0, "a/map-0"), (3.0, "a/map-1"), (10.0, "a/collect")]
     assert end == 10.0
 
@@ -138,25 +146,8 @@ def test_the_failure_said_is_the_first_in_the_variants_order_then_the_plans():
 
 
 def _time_left(specs, plans, seconds, slots):
-    """Runs the queue on a simulated clock, a StepPace beside it: (time,
-    step, the time left said as it finished) for every step."""
-    q, pace = StepQueue(None, specs, plans), StepPace(slots)
-    clock, running, said = 0.0, [], []
-    while True:
-        while len(running) < slots and (taken := q.take()) is not None:
-            spec, step, _ = taken
-            heapq.heappush(running, (clock + seconds.get(step.stage, 0.0), clock, spec.name, step.key, spec, step))
-        if not running:
-            return said
-        clock, _, _, _, spec, step = heapq.heappop(running)
-        if step.key == COLLECT:
-            q.collected(spec, {})
-            continue
-        run = StageRun(step.key, {"fingerprint": "x", "seconds": seconds[step.stage]}, 0.0)
-        q.finished(spec, step, run)
-        pace.add(step, run)
-        said.append((clock, f"{spec.name}/{step.key}",
-                     pace.left(q, [(sp, st, t0) for _, t0, _, _, sp, st in running], clock)))
+    """(time, step, the time left said as it finished) for every step."""
+    return _simulate(StepQueue(None, specs, plans), seconds, slots, StepPace(slots))[2]
 
 
 def test_the_time_left_is_never_less_than_the_longest_chain():

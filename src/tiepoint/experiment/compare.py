@@ -275,11 +275,16 @@ class Pace:
         return result
 
 
+def announce(ctx: StageContext, spec: VariantSpec) -> None:
+    """The log's line as a variant starts: its name, kind and pipeline or threshold."""
+    ctx.log(f"[{spec.name}] {spec.kind}" + (f": {spec.pipeline}" if spec.pipeline else
+                                             f", SIFT peak threshold {spec.peak_threshold:g}"))
+
+
 def run_variant(ctx: StageContext, spec: VariantSpec) -> dict[str, Any]:
     """Every step of one variant (:func:`~tiepoint.experiment.stages.plan`),
     in this process, then its results."""
-    ctx.log(f"[{spec.name}] {spec.kind}" + (f": {spec.pipeline}" if spec.pipeline else
-                                             f", SIFT peak threshold {spec.peak_threshold:g}"))
+    announce(ctx, spec)
     t0 = time.perf_counter()
     ctx.ws.variant(spec.name).root.mkdir(parents=True, exist_ok=True)
     runs = S.run_steps(ctx, spec, S.plan(ctx, spec))
@@ -289,6 +294,7 @@ def run_variant(ctx: StageContext, spec: VariantSpec) -> dict[str, Any]:
 
 #: the collection of a variant's results, the last step of its plan on a pool
 COLLECT = "collect"
+_COLLECT_STEP = S.Step(COLLECT, COLLECT, None, ())
 
 
 def run_on_pool(pool: Executor, jobs: int, ctx: StageContext, specs: list[VariantSpec],
@@ -321,8 +327,7 @@ def run_on_pool(pool: Executor, jobs: int, ctx: StageContext, specs: list[Varian
         while len(running) < jobs and (taken := queue.take()) is not None:
             spec, step, deps = taken
             if queue.starting(spec):
-                ctx.log(f"[{spec.name}] {spec.kind}" + (f": {spec.pipeline}" if spec.pipeline else
-                                                       f", SIFT peak threshold {spec.peak_threshold:g}"))
+                announce(ctx, spec)
             task = (_collect_task, ctx, spec, list(deps)) if step.key == COLLECT else (_step_task, ctx, level, spec,
                                                                                          step)
             running[pool.submit(*task, *deps.values())] = (spec, step, time.perf_counter())
@@ -366,7 +371,7 @@ class StepQueue:
                  plans: dict[str, list[S.Step]] | None = None):
         self.specs = specs
         self.plans = plans if plans is not None else {s.name: S.plan(ctx, s) for s in specs}
-        self.todo = {s.name: list(self.plans[s.name]) + [S.Step(COLLECT, COLLECT, None, ())] for s in specs}
+        self.todo = {s.name: list(self.plans[s.name]) + [_COLLECT_STEP] for s in specs}
         self.steps = sum(len(p) for p in self.plans.values())
         self.runs: dict[str, dict[str, Any]] = {s.name: {} for s in specs}
         self.busy = {s.name: 0 for s in specs}
@@ -426,8 +431,7 @@ class StepQueue:
         for spec in self.specs:
             if spec.name in self.errors:
                 errors = self.errors[spec.name]
-                raise next(errors[s.key] for s in self.plans[spec.name] + [S.Step(COLLECT, COLLECT, None, ())]
-                           if s.key in errors)
+                raise next(errors[s.key] for s in self.plans[spec.name] + [_COLLECT_STEP] if s.key in errors)
         return [self.done[s.name] for s in self.specs]
 
 

@@ -24,7 +24,8 @@ run, check and record.
 :func:`plan` turns the table into the steps of one variant, each with the
 steps it needs; :func:`run_steps` runs them in order in this process.  The
 experiment runs the same steps inline, each on a local pool as soon as
-the steps it needs are done, or as tasks on a Dask cluster; ``tune`` runs the first ones on its sample.
+the steps it needs are done, or as tasks on a Dask cluster; ``tune`` runs
+the first ones on its sample.
 Adding a stage is one function and one entry in :data:`STAGES`
 (docs/architecture.md); what a stage records under ``measures`` joins the
 variant's row in ``results.json``.
