@@ -17,7 +17,6 @@ from ..experiment.tune import TuneOptions
 from ..geo.service import GeoOptions
 from ..methods.registry import POSITIVE, Range
 from ..options import add_fields, from_args, number
-from ..report.html import build_report
 from ..sfm.dense import DenseOptions
 from ..sfm.reconstruct import SfmOptions
 from ..stereo import StereoOptions
@@ -96,6 +95,7 @@ def tables_and_report(workspace: Path, no_report: bool) -> int:
     """Print an experiment's tables.md, and write its report unless ``no_report``."""
     print((workspace / "tables.md").read_text())
     if not no_report:
+        from ..report.html import build_report  # here: matplotlib is a third of every start
         print(f"report: {build_report(workspace)}", file=sys.stderr)
     return 0
 

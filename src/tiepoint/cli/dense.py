@@ -11,7 +11,6 @@ from pathlib import Path
 from ..experiment.compare import densify
 from ..experiment.workspace import Workspace
 from ..io.files import strict_json, writable_folder
-from ..report.html import build_report
 from ..sfm.dense import dense_reconstruct, summary
 from ..sfm.reconstruct import MAPPERS
 from .common import (JOBS, UsageError, add_dense_options, command, command_line, dense_options, quiet_colmap,
@@ -76,5 +75,6 @@ def run_dense(args: argparse.Namespace) -> int:
 def run_report(args: argparse.Namespace) -> int:
     if not Path(args.workspace, "results.json").is_file():
         raise UsageError(f"{args.workspace}: no results.json (run tiepoint compare first)")
+    from ..report.html import build_report  # here: matplotlib is a third of every start
     print(build_report(args.workspace))
     return 0

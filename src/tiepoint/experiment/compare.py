@@ -131,6 +131,7 @@ class Experiment:
         specs = plan_variants(self.images, self.opts)
         for spec in specs:  # a folder of the workspace that is a link is refused now, before any work
             self.ws.variant(spec.name).images
+        self.ctx.features  # and the folder of the kept detections
         write_json(self.ws.experiment, {"images": str(self.images), "options": self.opts.todict(),
                                         "command": command, "versions": versions()})
         self._share_pairs()

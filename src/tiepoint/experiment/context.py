@@ -18,6 +18,7 @@ import pycolmap
 from ..geo.service import Control, GeoOptions
 from ..io.images import RAW_SUFFIXES, list_images
 from ..sfm import reconstruct as R
+from ..sfm.workspace import own_folder
 from ..text import printable
 from .options import ExperimentError, ExperimentOptions, VariantSpec
 from .workspace import Workspace
@@ -149,9 +150,11 @@ class StageContext:
 
     @property
     def features(self) -> Path:
-        """Where OpenCV's detections of the images are kept for every variant
-        and run of the workspace (the one around a tune's sample)."""
-        return (self.inside or self.ws.root) / "features"
+        """Where OpenCV's detections of the images, and the reads of
+        ``tune``'s sample images, are kept for every variant and run of the
+        workspace (the one around a tune's sample); refused where it is a
+        symbolic link (:func:`~tiepoint.sfm.workspace.own_folder`)."""
+        return own_folder((self.inside or self.ws.root) / "features")
 
     def sfm(self, spec: VariantSpec) -> R.SfmOptions:
         return replace(self.opts.sfm, peak_threshold=spec.peak_threshold, **spec.detector)

@@ -137,13 +137,19 @@ def extract(ctx: StageContext, spec: VariantSpec, seed: None = None, deps: Deps 
         return None if held == sorted(names) else f"its database holds {len(held)} of the {len(names)} images"
 
     def work() -> dict[str, Any]:
-        shared = None
+        shared, reads = None, None
+        try:
+            kept = ctx.features if sfm.extractor == "opencv" or sfm.window < 1 else None
+        except ValueError as e:  # made a link since the run began
+            raise StageError(f"{spec.name}: {e}") from None
         if sfm.extractor == "opencv":
             floor = min(SHARED_FLOOR, sfm.peak_threshold)
             opts = [CVSIFT_VERSION, sfm.max_image_size, sfm.max_features, floor]
-            shared = R.SharedDetections(ctx.features, {n: fingerprint([digest, opts]) for n, _, digest in listed},
+            shared = R.SharedDetections(kept, {n: fingerprint([digest, opts]) for n, _, digest in listed},
                                         floor, _progress(ctx, spec.name, "features"))
-        R.extract(v.database, image_dir, names, sfm, shared)
+        if sfm.window < 1:  # tune's sample: its candidates share the reads of the same files
+            reads = R.ReadCache(kept, {n: digest for n, _, digest in listed})
+        R.extract(v.database, image_dir, names, sfm, shared, reads)
         ctx.log(f"  {spec.name}: features extracted")
         return {"images": len(names)}
 

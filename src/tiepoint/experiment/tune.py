@@ -679,6 +679,8 @@ class SampleRuns:
         self.ran = 0.0  # seconds the sample's stages took in this run (0: every one was up to date)
         self.pool: ProcessPoolExecutor | None = None
         self.ctx: StageContext | None = None  # the sample's, once it is known
+        #: each enhancement's images on the sample, by the candidate of an earlier round that made them
+        self.made: dict[str, str] = {}
 
     def __enter__(self) -> "SampleRuns":
         if self.jobs > 1:
@@ -704,10 +706,19 @@ class SampleRuns:
                                georeference=False, jobs=1, jpeg_quality=opts.jpeg_quality, sfm=opts.sfm, methods=[],
                                thresholds=[], octave_side=side)
         self.ctx = StageContext.open(self.images, self.ws.tune, eo, self.log, inside=self.ws.root)
+        self.ctx.features  # where the sample's reads are kept: a link is refused now, before any work
 
     def _work(self, c: Candidate) -> tuple:
+        """A candidate's stages; one whose enhancement an earlier round's
+        candidate made reads that one's images (the same bytes: the
+        enhancement depends on the pipeline and the JPEG quality alone)
+        instead of making them again, and its features are those it would
+        have had (tests/test_read_cache.py)."""
         assert self.ctx is not None
-        return self.ctx, VariantSpec(c.name, c.kind, self.images, c.pipeline, c.peak_threshold, dict(c.detector)), \
+        kind, source = c.kind, self.images
+        if c.pipeline in self.made:
+            kind, source = "sweep", self.runs.variant(self.made[c.pipeline]).images
+        return self.ctx, VariantSpec(c.name, kind, source, c.pipeline, c.peak_threshold, dict(c.detector)), \
             SAMPLE_STAGES
 
     def add(self, cands: list[Candidate]) -> list[dict[str, Any]]:
@@ -733,6 +744,8 @@ class SampleRuns:
             raise WorkFailed(PROCESS_DIED.replace("the variants", "the sample")) from None
         for c in new:
             self.rows_[c.name] = {**c.todict(), **measure(self.runs, c.name, self.sample)}
+            if c.pipeline:
+                self.made.setdefault(c.pipeline, c.name)
         # an enhancement that lost the images' metadata would be compared with another camera: refused
         check_cameras([{"name": c.name, "kind": c.kind,
                         "cameras": R.feature_stats(self.runs.variant(c.name).database).cameras}

@@ -10,6 +10,7 @@
       digests.json               SHA-256 of each image file read, by its inode and times (a cache)
       look.db, vocab-tree.bin    low-resolution features of the originals, and a vocabulary tree trained on them
       pairs/KEY.txt              image pairs to match, chosen once per image set
+      features/                  OpenCV's detections and the reads of tune's sample images, by content (caches)
       tune/, tune.json           ``tiepoint tune`` (its own workspace, its choice)
       variants/NAME/             one variant (:mod:`tiepoint.sfm.workspace`)
 

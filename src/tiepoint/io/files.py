@@ -215,6 +215,47 @@ def write_atomic(path: str | os.PathLike, data: bytes) -> None:
         raise
 
 
+def save_arrays(path: str | os.PathLike, **arrays: Any) -> None:
+    """NumPy arrays in one ``.npz`` file, written atomically, with a SHA-256
+    of their bytes that :func:`load_arrays` checks."""
+    import io
+
+    import numpy as np
+
+    buf = io.BytesIO()
+    np.savez(buf, **arrays, sha256=np.array(_arrays_digest(arrays)))
+    write_atomic(path, buf.getvalue())
+
+
+def load_arrays(path: str | os.PathLike, names: tuple[str, ...]) -> dict[str, Any] | None:
+    """The arrays ``names`` of a file :func:`save_arrays` wrote, or None where
+    it is missing, is not such a file (truncated, damaged, tampered with,
+    pickled objects) or its bytes no longer match their digest: a cache
+    file that cannot be trusted is a cache miss, never an error."""
+    import zipfile
+
+    import numpy as np
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {n: z[n] for n in names}
+            said = str(z["sha256"])
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        return None
+    return arrays if said == _arrays_digest(arrays) else None
+
+
+def _arrays_digest(arrays: dict[str, Any]) -> str:
+    import numpy as np
+
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}:{a.dtype.str}:{a.shape};".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
 def fingerprint(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 

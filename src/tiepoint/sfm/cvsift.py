@@ -61,18 +61,25 @@ class Detection:
     seconds: float = 0.0
 
     def save(self, path: Path) -> None:
-        from ..io.files import write_atomic
-        import io
+        from ..io.files import save_arrays
 
-        buf = io.BytesIO()
-        np.savez(buf, keypoints=self.keypoints, response=self.response, descriptors=self.descriptors,
-                 seconds=np.float64(self.seconds))
-        write_atomic(path, buf.getvalue())
+        save_arrays(path, keypoints=self.keypoints, response=self.response, descriptors=self.descriptors,
+                    seconds=np.float64(self.seconds))
 
     @classmethod
-    def load(cls, path: Path) -> "Detection":
-        with np.load(path) as z:
-            return cls(z["keypoints"], z["response"], z["descriptors"], float(z["seconds"]))
+    def load(cls, path: Path) -> "Detection | None":
+        """The detection kept at ``path``; None where it is missing or cannot be trusted."""
+        from ..io.files import load_arrays
+
+        z = load_arrays(path, ("keypoints", "response", "descriptors", "seconds"))
+        if z is None:
+            return None
+        k, r, d = z["keypoints"], z["response"], z["descriptors"]
+        n = len(r)
+        if (k.dtype != np.float32 or k.shape != (n, 6) or r.dtype != np.float32 or r.ndim != 1
+                or d.dtype != np.uint8 or d.shape != (n, 128)):
+            return None
+        return cls(k, r, d, float(z["seconds"]))
 
 
 def read_grey(path: Path, max_image_size: int) -> tuple[np.ndarray, float, float]:
@@ -158,12 +165,7 @@ def _try_lock(path: Path) -> int | None:
 
 
 def _cached(path: Path) -> Detection | None:
-    if not path.is_file():
-        return None
-    try:
-        return Detection.load(path)
-    except (OSError, ValueError, KeyError):
-        return None  # a damaged cache file costs a detection
+    return Detection.load(path)  # a damaged cache file costs a detection
 
 
 def detections(image_dir: Path, names: list[str], cache: Path, keys: dict[str, str], max_image_size: int,

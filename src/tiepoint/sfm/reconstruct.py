@@ -20,7 +20,7 @@ import numpy as np
 import pycolmap
 
 from ..io.colmap_arrays import model_problem
-from ..io.files import replace_folder
+from ..io.files import fingerprint, load_arrays, replace_folder, save_arrays
 from ..methods.registry import POSITIVE, Range
 from ..options import option
 
@@ -240,12 +240,13 @@ class SharedDetections:
 
 
 def extract(database: Path, image_dir: Path, names: list[str], opts: SfmOptions,
-            shared: SharedDetections | None = None) -> None:
+            shared: SharedDetections | None = None, reads: "ReadCache | None" = None) -> None:
     """SIFT features of ``names`` (relative to ``image_dir``) into a new
     database, written under a temporary name and renamed when complete,
     with any journal of the database it replaces removed; by COLMAP, or
     (``opts.extractor == "opencv"``) by OpenCV from the ``shared``
-    detections (:mod:`.cvsift`)."""
+    detections (:mod:`.cvsift`).  Features in a window (``opts.window`` <
+    1, ``tune``'s sample) read each image through ``reads`` where given."""
     database = Path(database)
     if opts.first_octave is None:
         from ..io.images import long_side
@@ -268,7 +269,8 @@ def extract(database: Path, image_dir: Path, names: list[str], opts: SfmOptions,
         from . import cvsift
 
         cvsift.write_database(part, image_dir, sorted(names), mode, ro,
-                              lambda n: extract_window(image_dir / n, opts))
+                              lambda n: extract_window(image_dir / n, opts,
+                                                       None if reads is None else reads.file(n, opts.max_image_size)))
     else:
         pycolmap.extract_features(part, image_dir, image_names=names, camera_mode=mode, reader_options=ro,
                                   extraction_options=eo, device=pycolmap.Device.cpu)
@@ -321,7 +323,72 @@ def _extraction_options(opts: SfmOptions, max_features: int | None = None) -> py
     return eo
 
 
-def extract_window(path: Path, opts: SfmOptions) -> tuple[np.ndarray, np.ndarray]:
+#: bump when the grey of an image that :func:`read_grey` keeps would change (how it reads or shrinks)
+GREY_VERSION = 1
+
+
+@dataclass(frozen=True)
+class ReadCache:
+    """Where each image is kept as COLMAP's extraction reads it (its grey,
+    shrunk to the read size) for every candidate of ``tune``'s sample that
+    reads the same bytes at the same size: the ``folder``, and each image's
+    content digest (``digests``, by name).  The candidates of one
+    enhancement, and the original's threshold and detector candidates,
+    read the same files, and on large photographs the read and its shrink
+    cost more than the features in the window (on copr's 4272 px images
+    read at 1,600 px, 0.65 s against 0.1 to 0.3 s an image).  Only shrunk
+    reads are kept (:func:`read_grey`)."""
+
+    folder: Path
+    digests: dict[str, str]
+
+    def file(self, name: str, max_image_size: int) -> Path:
+        key = fingerprint(["grey", GREY_VERSION, pycolmap.__version__, self.digests[name], max_image_size])
+        return self.folder / f"grey-{key}.npz"
+
+
+def read_grey(path: Path, max_image_size: int, cached: Path | None = None) -> tuple[np.ndarray, int, int]:
+    """An image as COLMAP's extraction reads it: 8-bit grey by COLMAP's
+    own reader, shrunk by its own ``Bitmap.rescale`` where its longest
+    side is above ``max_image_size``; and the image's own width and
+    height.  With ``cached`` (a :meth:`ReadCache.file`), taken from there
+    where a whole, matching copy is, else read and, where it was shrunk,
+    kept there (read at its own size, its decoding costs little and its
+    grey takes more room than the file; a copy that cannot be written is
+    not kept: the read is what counts)."""
+    if cached is not None:
+        got = load_arrays(cached, ("grey", "size"))
+        if got is not None:
+            grey, size = got["grey"], got["size"]
+            if grey.dtype == np.uint8 and grey.ndim == 2 and size.shape == (2,) and int(size.min()) > 0:
+                w, h = int(size[0]), int(size[1])
+                if grey.shape == _read_shape(w, h, max_image_size):
+                    return grey, w, h
+    bitmap = pycolmap.Bitmap.read(str(path), False)
+    if bitmap is None:
+        raise ValueError(f"{path}: COLMAP cannot read it")
+    w, h = bitmap.width, bitmap.height
+    gh, gw = _read_shape(w, h, max_image_size)
+    if (gh, gw) != (h, w):  # as COLMAP's reader shrinks it
+        bitmap.rescale(gw, gh)
+    grey = np.asarray(bitmap.to_array())
+    if cached is not None and (gh, gw) != (h, w):
+        try:
+            save_arrays(cached, grey=grey, size=np.array([w, h], np.int64))
+        except OSError:
+            pass
+    return grey, w, h
+
+
+def _read_shape(w: int, h: int, max_image_size: int) -> tuple[int, int]:
+    """Height and width of a ``w`` x ``h`` image read at ``max_image_size``."""
+    if max(w, h) <= max_image_size:
+        return h, w
+    s = max_image_size / max(w, h)
+    return max(1, round(h * s)), max(1, round(w * s))
+
+
+def extract_window(path: Path, opts: SfmOptions, cached: Path | None = None) -> tuple[np.ndarray, np.ndarray]:
     """COLMAP's SIFT features of the centred window of an image that keeps
     ``opts.window`` of its width and height: the image read and shrunk as
     COLMAP's extraction reads it (its grey, to ``max_image_size``), COLMAP's
@@ -331,15 +398,8 @@ def extract_window(path: Path, opts: SfmOptions) -> tuple[np.ndarray, np.ndarray
     own pixels, so the camera is the whole image's.  On the whole image
     (``window`` 1) it gives exactly what ``extract_features`` stores (tested).
     Keypoints N x 6 (COLMAP's affine form), descriptors N x 128 bytes."""
-    bitmap = pycolmap.Bitmap.read(str(path), False)
-    if bitmap is None:
-        raise ValueError(f"{path}: COLMAP cannot read it")
-    w, h = bitmap.width, bitmap.height
+    grey, w, h = read_grey(path, opts.max_image_size, cached)
     opts = opts.resolved(max(w, h))
-    if max(w, h) > opts.max_image_size:  # as COLMAP's reader shrinks it
-        s = opts.max_image_size / max(w, h)
-        bitmap.rescale(max(1, round(w * s)), max(1, round(h * s)))
-    grey = np.asarray(bitmap.to_array())
     sx, sy = w / grey.shape[1], h / grey.shape[0]
     gh, gw = grey.shape
     ww, wh = min(gw, max(16, round(gw * opts.window))), min(gh, max(16, round(gh * opts.window)))
