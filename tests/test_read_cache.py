@@ -142,7 +142,8 @@ def test_tune_reads_and_enhances_each_file_once_and_never_writes_through_a_link(
     enhancement the images its first candidate made, which no later one
     makes again); and the ranking that of a tune in which every candidate
     enhances and reads its own (both turned off, in this process), measure
-    for measure.  A ``features`` folder that is a symbolic link is refused
+    for measure.  A killed run's half-written file there is removed by the
+    next run; a ``features`` folder that is a symbolic link is refused
     before any work, and nothing is written where it points."""
     import json
     import shutil
@@ -187,12 +188,19 @@ def test_tune_reads_and_enhances_each_file_once_and_never_writes_through_a_link(
     assert plain["sample"] == doc["sample"] and plain["rounds"] == doc["rounds"]
     assert measures(plain) == measures(doc)
 
+    # a run killed while it kept a read leaves its temporary file: the next run (under the lock) removes it
+    stale = tmp_path / "ws" / "features" / ".tiepoint-killed.part"
+    stale.write_bytes(b"half a read")
+    r = subprocess.run(cmd + ["--sample-window", "0.6"], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr
+    assert not stale.exists()
+
     # the workspace's own features folder swapped for a link to someone's folder, the tune asked again
     # with other options (so that it has work to do)
     shutil.rmtree(tmp_path / "ws" / "features")
     (tmp_path / "theirs").mkdir()
     os.symlink(tmp_path / "theirs", tmp_path / "ws" / "features")
-    r = subprocess.run(cmd + ["--sample-window", "0.6"], capture_output=True, text=True, timeout=900)
+    r = subprocess.run(cmd + ["--sample-window", "0.7"], capture_output=True, text=True, timeout=900)
     assert r.returncode != 0 and "symbolic link" in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert list((tmp_path / "theirs").iterdir()) == []
 

@@ -39,7 +39,7 @@ import pycolmap
 
 from .. import __version__
 from ..geo.georeference import control_disagrees
-from ..io.files import room_problem, write_atomic, write_json
+from ..io.files import remove_stale_parts, room_problem, write_atomic, write_json
 from ..runtime import FolderInUse, dask_client, pool_size, process_pool
 from ..sfm import reconstruct as R
 from ..sfm.ledger import StageError, StageRun
@@ -131,7 +131,7 @@ class Experiment:
         specs = plan_variants(self.images, self.opts)
         for spec in specs:  # a folder of the workspace that is a link is refused now, before any work
             self.ws.variant(spec.name).images
-        self.ctx.features  # and the folder of the kept detections
+        remove_stale_parts(self.ctx.features)  # the kept detections' folder too; a killed run's half files go
         write_json(self.ws.experiment, {"images": str(self.images), "options": self.opts.todict(),
                                         "command": command, "versions": versions()})
         self._share_pairs()

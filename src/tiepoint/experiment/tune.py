@@ -53,7 +53,7 @@ import numpy as np
 import pycolmap
 
 from .. import __version__
-from ..io.files import fingerprint, room_problem, write_json
+from ..io.files import fingerprint, remove_stale_parts, room_problem, write_json
 from ..methods.registry import Range
 from ..options import option
 from ..io.images import long_side
@@ -706,7 +706,7 @@ class SampleRuns:
                                georeference=False, jobs=1, jpeg_quality=opts.jpeg_quality, sfm=opts.sfm, methods=[],
                                thresholds=[], octave_side=side)
         self.ctx = StageContext.open(self.images, self.ws.tune, eo, self.log, inside=self.ws.root)
-        self.ctx.features  # where the sample's reads are kept: a link is refused now, before any work
+        remove_stale_parts(self.ctx.features)  # a link refused now, before any work; a killed run's half files go
 
     def _work(self, c: Candidate) -> tuple:
         """A candidate's stages; one whose enhancement an earlier round's
