@@ -59,53 +59,78 @@ def test_a_kept_read_gives_the_features_of_a_fresh_one(tmp_path):
     first read keeps its grey, the second takes it from there (the photo
     itself gone), and the window's keypoints and descriptors are those of a
     read without the cache, byte for byte; so is the grey, against
-    COLMAP's own read and shrink by hand."""
+    COLMAP's own read and shrink by hand.  The seconds are counted: the
+    read's, then the kept read's at what it cost."""
     photo = _photo(tmp_path / "p.jpg")
     opts = R.SfmOptions(max_image_size=400, window=0.5, peak_threshold=0.002)
     fresh = R.extract_window(photo, opts)
     cache = R.ReadCache(tmp_path / "features", {"p.jpg": "digest-of-p"})
     kept = cache.file("p.jpg", 400)
-    first = R.extract_window(photo, opts, kept)
-    assert kept.is_file()
-    own = R.ReadCache(tmp_path / "features", {"p.jpg": "digest-of-p"}).file("p.jpg", 900)
-    R.extract_window(photo, R.SfmOptions(max_image_size=900, window=0.5), own)
-    assert not own.exists()  # read at its own size: nothing kept
+    first = R.extract_window(photo, opts, cache, "p.jpg")
+    assert kept.is_file() and cache.read_seconds > 0 and cache.kept_seconds == 0
+    took = cache.read_seconds
     photo.rename(tmp_path / "gone.jpg")
-    second = R.extract_window(photo, opts, kept)  # from the kept read: the photo is not there
+    second = R.extract_window(photo, opts, cache, "p.jpg")  # from the kept read: the photo is not there
+    assert cache.read_seconds == took and cache.kept_seconds == pytest.approx(took)
     assert len(fresh[0]) > 20
     for a, b in ((fresh, first), (fresh, second)):
         assert a[0].tobytes() == b[0].tobytes() and a[1].tobytes() == b[1].tobytes()
     bitmap = pycolmap.Bitmap.read(str(tmp_path / "gone.jpg"), False)
     bitmap.rescale(400, 267)
-    grey, w, h = R.read_grey(photo, 400, kept)
+    grey, w, h = cache.read(photo, "p.jpg", 400)
     assert (w, h) == (900, 600) and np.array_equal(grey, np.asarray(bitmap.to_array()))
-    # another size, another digest: another file
+    # another size, another digest: another file; read at its own size: nothing kept
     assert cache.file("p.jpg", 200) != kept
     assert R.ReadCache(cache.folder, {"p.jpg": "another"}).file("p.jpg", 400) != kept
+    (tmp_path / "gone.jpg").rename(photo)
+    R.extract_window(photo, R.SfmOptions(max_image_size=900, window=0.5), cache, "p.jpg")
+    assert not cache.file("p.jpg", 900).exists()
 
 
-def test_a_kept_read_that_cannot_be_trusted_is_read_again(tmp_path):
-    """Damaged, or whole but of another shape than the image read at that
-    size gives (a grey of another image kept under this one's name): read
-    again from the photo, the same features as a fresh read, and the kept
-    file made right."""
+def test_a_kept_read_that_cannot_be_used_is_read_again(tmp_path):
+    """Damaged; whole but of another shape than the image read at that
+    size gives, of another type, with a size or seconds that are not what
+    they should be; a bare .npy; a named pipe (never opened for reading);
+    and 300 copies with random bytes changed: each read again from the
+    photo (or, where a changed byte left it whole, the same grey), the
+    same features as a fresh read, never an error."""
     photo = _photo(tmp_path / "p.jpg")
     opts = R.SfmOptions(max_image_size=400, window=0.5, peak_threshold=0.002)
     fresh = R.extract_window(photo, opts)
-    kept = R.ReadCache(tmp_path / "features", {"p.jpg": "d"}).file("p.jpg", 400)
-    R.extract_window(photo, opts, kept)
-    for damage in ("truncate", "shape", "size", "dtype"):
-        if damage == "truncate":
-            kept.write_bytes(kept.read_bytes()[:1000])
-        elif damage == "shape":
-            save_arrays(kept, grey=np.zeros((10, 10), np.uint8), size=np.array([900, 600]))
-        elif damage == "size":
-            save_arrays(kept, grey=np.zeros((267, 400), np.uint8), size=np.array([0, 600]))
-        else:
-            save_arrays(kept, grey=np.zeros((267, 400), np.float32), size=np.array([900, 600]))
-        got = R.extract_window(photo, opts, kept)
-        assert got[0].tobytes() == fresh[0].tobytes() and got[1].tobytes() == fresh[1].tobytes(), damage
-        assert load_arrays(kept, ("grey", "size"))["grey"].shape == (267, 400)
+    cache = R.ReadCache(tmp_path / "features", {"p.jpg": "d"})
+    kept = cache.file("p.jpg", 400)
+    R.extract_window(photo, opts, cache, "p.jpg")
+    good = kept.read_bytes()
+    grey = load_arrays(kept, ("grey",))["grey"]
+    s = np.float64(0.5)
+    damages = {
+        "truncated": lambda: kept.write_bytes(good[:1000]),
+        "shape": lambda: save_arrays(kept, grey=np.zeros((10, 10), np.uint8), size=np.array([900, 600]), seconds=s),
+        "size": lambda: save_arrays(kept, grey=grey, size=np.array([0, 600]), seconds=s),
+        "size as text": lambda: save_arrays(kept, grey=grey, size=np.array(["900", "600"]), seconds=s),
+        "dtype": lambda: save_arrays(kept, grey=grey.astype(np.float32), size=np.array([900, 600]), seconds=s),
+        "seconds": lambda: save_arrays(kept, grey=grey, size=np.array([900, 600]), seconds=np.zeros(3)),
+        "npy": lambda: np.save(open(kept, "wb"), grey),
+    }
+    for what, damage in damages.items():
+        kept.unlink(missing_ok=True)
+        damage()
+        got = R.extract_window(photo, opts, cache, "p.jpg")
+        assert got[0].tobytes() == fresh[0].tobytes() and got[1].tobytes() == fresh[1].tobytes(), what
+        assert load_arrays(kept, ("grey", "size"))["grey"].shape == (267, 400), what  # made right
+    kept.unlink()
+    os.mkfifo(kept)
+    got = R.extract_window(photo, opts, cache, "p.jpg")  # would hang for ever if the pipe were opened
+    assert got[0].tobytes() == fresh[0].tobytes()
+    assert load_arrays(kept, ("grey",))["grey"].shape == (267, 400)  # replaced by a whole copy
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        bad = bytearray(good)
+        for at in rng.integers(0, len(bad), rng.integers(1, 5)):
+            bad[at] = int(rng.integers(0, 256))
+        kept.write_bytes(bytes(bad))
+        g, w, h = cache.read(photo, "p.jpg", 400)
+        assert (w, h) == (900, 600) and np.array_equal(g, grey)
 
 
 def test_a_read_that_cannot_be_kept_still_counts(tmp_path):
@@ -114,15 +139,17 @@ def test_a_read_that_cannot_be_kept_still_counts(tmp_path):
     photo = _photo(tmp_path / "p.jpg")
     (tmp_path / "features").write_text("a file, not a folder")
     opts = R.SfmOptions(max_image_size=400, window=0.5, peak_threshold=0.002)
-    kept = R.ReadCache(tmp_path / "features", {"p.jpg": "d"}).file("p.jpg", 400)
-    assert R.extract_window(photo, opts, kept)[0].tobytes() == R.extract_window(photo, opts)[0].tobytes()
+    cache = R.ReadCache(tmp_path / "features", {"p.jpg": "d"})
+    assert R.extract_window(photo, opts, cache, "p.jpg")[0].tobytes() == R.extract_window(photo, opts)[0].tobytes()
     assert (tmp_path / "features").read_text() == "a file, not a folder"
 
 
 def test_a_truncated_detection_in_the_cache_costs_a_detection(tmp_path):
     """OpenCV's kept detections: a file cut short (a zip without its end)
     raised BadZipFile out of the extract stage before; now it is detected
-    again, as a damaged file of any other kind was."""
+    again, as a damaged file of any other kind was; so is a whole one whose
+    arrays are not of their shapes; and a link in the place of its lock
+    file is never followed."""
     folder = tmp_path / "images"
     folder.mkdir()
     _photo(folder / "0.jpg", 320, 240)
@@ -133,6 +160,17 @@ def test_a_truncated_detection_in_the_cache_costs_a_detection(tmp_path):
     again = cvsift.detections(folder, ["0.jpg"], tmp_path / "c", keys, 3200, 0.001, 1000)
     assert np.array_equal(first["0.jpg"].keypoints, again["0.jpg"].keypoints)
     assert cvsift.Detection.load(path) is not None  # made right
+    det = first["0.jpg"]
+    save_arrays(path, keypoints=det.keypoints, response=np.float32(1.0), descriptors=det.descriptors,
+                seconds=np.float64(0.1))  # whole, but its response not a list: not used
+    assert cvsift.Detection.load(path) is None
+    # the lock file's place taken by a link to someone's file: never followed, the detection made without it
+    path.unlink()
+    (tmp_path / "c" / ".k0.lock").unlink()
+    theirs = tmp_path / "theirs.txt"
+    os.symlink(theirs, tmp_path / "c" / ".k0.lock")
+    again = cvsift.detections(folder, ["0.jpg"], tmp_path / "c", keys, 3200, 0.001, 1000)
+    assert np.array_equal(first["0.jpg"].keypoints, again["0.jpg"].keypoints) and not theirs.exists()
 
 
 def test_tune_reads_and_enhances_each_file_once_and_never_writes_through_a_link(survey, tmp_path, monkeypatch):
@@ -174,17 +212,22 @@ def test_tune_reads_and_enhances_each_file_once_and_never_writes_through_a_link(
     for name in again:
         assert not (variants / name / "images").exists(), name  # read the images made before, not made again
 
+    measures = lambda d: [{k: v for k, v in row.items() if k != "seconds"} for row in d["ranking"]]
+    one = T.tune(survey.dark, tmp_path / "one", T.TuneOptions(methods=["clahe"], sample=4, patch=4, image_size=400,
+                                                              jobs=1), log=lambda m: None)
+    assert measures(one) == measures(doc)  # one process, the same borrowing and kept reads
+    assert all(not (tmp_path / "one" / "tune" / "variants" / n / "images").exists() for n in again)
+
     def own_work(self, c):  # every candidate enhances and reads its own, as before
         return self.ctx, VariantSpec(c.name, c.kind, self.images, c.pipeline, c.peak_threshold,
                                      dict(c.detector)), T.SAMPLE_STAGES
 
-    monkeypatch.setattr(R.ReadCache, "file", lambda self, name, size: None)
+    monkeypatch.setattr(R.ReadCache, "read", lambda self, path, name, size: R.read_grey(path, size))
     monkeypatch.setattr(T.SampleRuns, "_work", own_work)
     plain = T.tune(survey.dark, tmp_path / "plain", T.TuneOptions(methods=["clahe"], sample=4, patch=4,
                                                                    image_size=400, jobs=1), log=lambda m: None)
     assert not list((tmp_path / "plain").glob("features/grey-*"))
     assert all((tmp_path / "plain" / "tune" / "variants" / n / "images").is_dir() for n in again)
-    measures = lambda d: [{k: v for k, v in row.items() if k != "seconds"} for row in d["ranking"]]
     assert plain["sample"] == doc["sample"] and plain["rounds"] == doc["rounds"]
     assert measures(plain) == measures(doc)
 
@@ -203,6 +246,7 @@ def test_tune_reads_and_enhances_each_file_once_and_never_writes_through_a_link(
     r = subprocess.run(cmd + ["--sample-window", "0.7"], capture_output=True, text=True, timeout=900)
     assert r.returncode != 0 and "symbolic link" in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert list((tmp_path / "theirs").iterdir()) == []
+    assert (tmp_path / "ws" / "tune.json").is_file()  # refused before any work: the last answer still there
 
 
 def test_the_features_folder_of_a_workspace_is_never_a_link(survey, tmp_path):

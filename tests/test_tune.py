@@ -454,3 +454,35 @@ def test_the_full_runs_are_estimated_from_the_samples_pace_by_hand(tmp_path):
     for bad in ("soon", None, float("nan"), -1):
         (folder / "stages.json").write_text(json.dumps({"extract": {"seconds": bad}, "match": {"seconds": 1.0}}))
         assert full_estimate(ws, tuned, 10, [{"name": "clahe"}], opts) is None  # edited by hand: no estimate
+
+
+def test_the_estimate_counts_the_reads_and_enhancements_the_sample_shared_by_hand(tmp_path):
+    """A candidate that read the images an earlier one made has no
+    enhancement of its own: the full run will enhance, so the maker's
+    seconds count; the reads (whole images, whatever the window) count
+    once per image, not over the window's share, and the kept reads it
+    took at what they cost when made; a read record that is not a number
+    counts nothing."""
+    from tiepoint.experiment.options import ExperimentOptions
+    from tiepoint.experiment.tune import full_estimate
+    from tiepoint.experiment.workspace import Workspace
+    from tiepoint.sfm.reconstruct import SfmOptions
+
+    ws = Workspace(tmp_path / "ws")
+    for name, st in (("he", {"enhance": {"seconds": 2.0}, "extract": {"seconds": 4.0, "reads": 2.0, "kept_reads": 0.0},
+                             "match": {"seconds": 1.0}}),
+                     ("he+dsp", {"extract": {"seconds": 6.0, "reads": 0.0, "kept_reads": 2.0},
+                                 "match": {"seconds": 1.0}})):
+        (ws.tune / "variants" / name).mkdir(parents=True)
+        (ws.tune / "variants" / name / "stages.json").write_text(json.dumps(st))
+    tuned = {"sample": {"images": list("abcd"), "pairs": 6, "window": 0.5, "of": 10},
+             "ranking": [{"name": "he+dsp", "pipeline": "he"}, {"name": "he", "pipeline": "he"}]}
+    opts = ExperimentOptions(jobs=1, sfm=SfmOptions())
+    # he: 2 / 4 x 10 = 5; (4 - 2) / 4 / 0.25 x 10 = 20; 2 / 4 x 10 = 5; 1 / 6 / 0.25 x 45 = 30
+    assert full_estimate(ws, tuned, 10, [{"name": "he", "pipeline": "he"}], opts) == pytest.approx(60)
+    # he+dsp: he's enhancement 5; 6 / 4 / 0.25 x 10 = 60; the kept reads 2 / 4 x 10 = 5; 30
+    assert full_estimate(ws, tuned, 10, [{"name": "he+dsp", "pipeline": "he"}], opts) == pytest.approx(100)
+    st = json.loads((ws.tune / "variants" / "he+dsp" / "stages.json").read_text())
+    st["extract"].update(reads="soon", kept_reads=float("nan"))
+    (ws.tune / "variants" / "he+dsp" / "stages.json").write_text(json.dumps(st))
+    assert full_estimate(ws, tuned, 10, [{"name": "he+dsp", "pipeline": "he"}], opts) == pytest.approx(95)

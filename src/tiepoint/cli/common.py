@@ -95,7 +95,7 @@ def tables_and_report(workspace: Path, no_report: bool) -> int:
     """Print an experiment's tables.md, and write its report unless ``no_report``."""
     print((workspace / "tables.md").read_text())
     if not no_report:
-        from ..report.html import build_report  # here: matplotlib is a third of every start
+        from ..report.html import build_report  # here: matplotlib.pyplot, a quarter of every start
         print(f"report: {build_report(workspace)}", file=sys.stderr)
     return 0
 

@@ -75,6 +75,6 @@ def run_dense(args: argparse.Namespace) -> int:
 def run_report(args: argparse.Namespace) -> int:
     if not Path(args.workspace, "results.json").is_file():
         raise UsageError(f"{args.workspace}: no results.json (run tiepoint compare first)")
-    from ..report.html import build_report  # here: matplotlib is a third of every start
+    from ..report.html import build_report  # here: matplotlib.pyplot, a quarter of every start
     print(build_report(args.workspace))
     return 0

@@ -151,7 +151,9 @@ def extract(ctx: StageContext, spec: VariantSpec, seed: None = None, deps: Deps 
             reads = R.ReadCache(kept, {n: digest for n, _, digest in listed})
         R.extract(v.database, image_dir, names, sfm, shared, reads)
         ctx.log(f"  {spec.name}: features extracted")
-        return {"images": len(names)}
+        if reads is None:
+            return {"images": len(names)}
+        return {"images": len(names), "reads": reads.read_seconds, "kept_reads": reads.kept_seconds}
 
     return run_stage(v, "extract", key, check, work, ctx.log, spec.name)
 

@@ -62,6 +62,7 @@ from ..runtime import pool_size, process_pool
 from ..sfm import pairs as P
 from ..sfm import reconstruct as R
 from ..sfm.ledger import StageError, is_time, recorded_seconds
+from ..sfm.workspace import own_folder
 from . import look
 from . import stages as S
 from .compare import Experiment, check_cameras
@@ -596,6 +597,8 @@ def tune(images: str | Path, workspace: str | Path, opts: TuneOptions | None = N
 def _tune(images: Path, ws: Workspace, opts: TuneOptions, log: Callable[[str], None], t0: float) -> dict[str, Any]:
     with ws.lock(), SampleRuns(images, ws, opts, log) as runs:  # its processes start while the sample is chosen
         ws.claim()
+        # where the sample's reads are kept: a link refused before any work, a killed run's half files removed
+        remove_stale_parts(own_folder(ws.root / "features"))
         probe = StageContext.open(images, ws.tune, ExperimentOptions(methods=[], thresholds=[], sfm=opts.sfm), log)
         before = _earlier_answer(ws)
         # tune.json is the answer of the last tune that finished: not of this one until it does
@@ -706,7 +709,6 @@ class SampleRuns:
                                georeference=False, jobs=1, jpeg_quality=opts.jpeg_quality, sfm=opts.sfm, methods=[],
                                thresholds=[], octave_side=side)
         self.ctx = StageContext.open(self.images, self.ws.tune, eo, self.log, inside=self.ws.root)
-        remove_stale_parts(self.ctx.features)  # a link refused now, before any work; a killed run's half files go
 
     def _work(self, c: Candidate) -> tuple:
         """A candidate's stages; one whose enhancement an earlier round's
@@ -837,16 +839,34 @@ def full_estimate(ws: Workspace, tuned: dict[str, Any], names: int, cands: list[
         full_pairs = names * (names - 1) / 2
     else:
         full_pairs = names * (sfm.sequential_overlap if sfm.matcher == "sequential" else sfm.neighbours)
+    runs = Workspace(ws.tune)
+    made = {}  # each enhancement's seconds on the sample, by the candidate that made its images
+    for r in tuned.get("ranking", []):
+        if isinstance(r, dict) and isinstance(r.get("pipeline"), str) and r["pipeline"] not in made:
+            enh = runs.variant(str(r.get("name"))).stages().get("enhance")
+            if isinstance(enh, dict):
+                made[r["pipeline"]] = recorded_seconds(enh)
     total = 0.0
     for c in cands:
-        st = Workspace(ws.tune).variant(c["name"]).stages()
+        st = runs.variant(c["name"]).stages()
         if not all(isinstance(st.get(k_), dict) and recorded_seconds(st[k_]) == st[k_].get("seconds")
                    for k_ in ("extract", "match")):
             return None  # a record edited by hand, or of another kind: no estimate rather than a wrong one
         secs = {k_: recorded_seconds(st.get(k_)) for k_ in ("enhance", "extract", "match")}
-        total += (secs["enhance"] / k * names + secs["extract"] / k / w * names
-                  + secs["match"] / pairs / w * full_pairs)
+        if "enhance" not in st and c.get("pipeline"):  # it read the images an earlier candidate made
+            secs["enhance"] = made.get(c["pipeline"], 0.0)
+        # the whole images are read and shrunk whatever the window: the reads it made, and those it took
+        # kept, at what they cost when made (:class:`~tiepoint.sfm.reconstruct.ReadCache`)
+        reads = min(_seconds(st["extract"].get("reads")), secs["extract"])
+        kept = _seconds(st["extract"].get("kept_reads"))
+        total += (secs["enhance"] / k * names + (secs["extract"] - reads) / k / w * names
+                  + (reads + kept) / k * names + secs["match"] / pairs / w * full_pairs)
     return total / pool_size(opts.jobs, len(cands))
+
+
+def _seconds(x: Any) -> float:
+    """A recorded number of seconds, 0 where it is missing or not one."""
+    return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) and 0 <= x < 1e9 else 0.0
 
 
 def auto_compare(images: str | Path, workspace: str | Path, opts: ExperimentOptions, tune_opts: TuneOptions,

@@ -227,22 +227,28 @@ def save_arrays(path: str | os.PathLike, **arrays: Any) -> None:
     write_atomic(path, buf.getvalue())
 
 
-def load_arrays(path: str | os.PathLike, names: tuple[str, ...]) -> dict[str, Any] | None:
+def load_arrays(path: str | os.PathLike, names: tuple[str, ...], limit: int = 1 << 30) -> dict[str, Any] | None:
     """The arrays ``names`` of a file :func:`save_arrays` wrote, or None where
-    it is missing, is not such a file (truncated, damaged, tampered with,
-    pickled objects) or its bytes no longer match their digest: a cache
-    file that cannot be trusted is a cache miss, never an error."""
-    import zipfile
+    it is missing, not a regular file (a pipe is never opened for
+    reading), larger than ``limit`` bytes, not such a file (truncated,
+    damaged, a bare ``.npy``, pickled objects) or where its bytes no longer
+    match their digest: a cache file that cannot be used is a cache miss,
+    never an error.  The digest is of damage, not of intent: it is in the
+    file, and the workspace is trusted."""
+    import io
 
     import numpy as np
 
     try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {n: z[n] for n in names}
+        raw = read_file(path, limit)
+        with np.load(io.BytesIO(raw), allow_pickle=False) as z:
+            every = {n: z[n] for n in z.files if n != "sha256"}
             said = str(z["sha256"])
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        if said != _arrays_digest(every):
+            return None
+        return {n: every[n] for n in names}
+    except Exception:  # whatever a missing or damaged file raises (OSError, BadZipFile, KeyError, TokenError ...)
         return None
-    return arrays if said == _arrays_digest(arrays) else None
 
 
 def _arrays_digest(arrays: dict[str, Any]) -> str:

@@ -74,12 +74,13 @@ class Detection:
         z = load_arrays(path, ("keypoints", "response", "descriptors", "seconds"))
         if z is None:
             return None
-        k, r, d = z["keypoints"], z["response"], z["descriptors"]
-        n = len(r)
-        if (k.dtype != np.float32 or k.shape != (n, 6) or r.dtype != np.float32 or r.ndim != 1
-                or d.dtype != np.uint8 or d.shape != (n, 128)):
+        k, r, d, secs = z["keypoints"], z["response"], z["descriptors"], z["seconds"]
+        if r.dtype != np.float32 or r.ndim != 1 or secs.dtype.kind != "f" or secs.shape != ():
             return None
-        return cls(k, r, d, float(z["seconds"]))
+        n = len(r)
+        if k.dtype != np.float32 or k.shape != (n, 6) or d.dtype != np.uint8 or d.shape != (n, 128):
+            return None
+        return cls(k, r, d, float(secs))
 
 
 def read_grey(path: Path, max_image_size: int) -> tuple[np.ndarray, float, float]:
@@ -152,10 +153,15 @@ def write_database(database: Path, image_dir: Path, names: list[str], camera_mod
 
 
 def _try_lock(path: Path) -> int | None:
-    """An exclusive lock on ``path`` if no other process holds it, else None."""
+    """An exclusive lock on ``path`` if no other process holds it, else
+    None; -1 where no lock file can be made there (a link in its place is
+    never followed: the work is done without one)."""
     import fcntl
 
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o666)
+    except OSError:
+        return -1
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         return fd
@@ -201,7 +207,8 @@ def detections(image_dir: Path, names: list[str], cache: Path, keys: dict[str, s
                 det.save(path)
             return det
         finally:
-            os.close(fd)
+            if fd >= 0:
+                os.close(fd)
 
     pending = list(names)
     with ThreadPoolExecutor(max_workers=max(1, threads)) as pool:

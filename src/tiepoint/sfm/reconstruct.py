@@ -246,7 +246,8 @@ def extract(database: Path, image_dir: Path, names: list[str], opts: SfmOptions,
     with any journal of the database it replaces removed; by COLMAP, or
     (``opts.extractor == "opencv"``) by OpenCV from the ``shared``
     detections (:mod:`.cvsift`).  Features in a window (``opts.window`` <
-    1, ``tune``'s sample) read each image through ``reads`` where given."""
+    1, ``tune``'s sample) read each image through ``reads`` where given
+    (:class:`ReadCache`)."""
     database = Path(database)
     if opts.first_octave is None:
         from ..io.images import long_side
@@ -269,8 +270,7 @@ def extract(database: Path, image_dir: Path, names: list[str], opts: SfmOptions,
         from . import cvsift
 
         cvsift.write_database(part, image_dir, sorted(names), mode, ro,
-                              lambda n: extract_window(image_dir / n, opts,
-                                                       None if reads is None else reads.file(n, opts.max_image_size)))
+                              lambda n: extract_window(image_dir / n, opts, reads, n))
     else:
         pycolmap.extract_features(part, image_dir, image_names=names, camera_mode=mode, reader_options=ro,
                                   extraction_options=eo, device=pycolmap.Device.cpu)
@@ -327,7 +327,7 @@ def _extraction_options(opts: SfmOptions, max_features: int | None = None) -> py
 GREY_VERSION = 1
 
 
-@dataclass(frozen=True)
+@dataclass
 class ReadCache:
     """Where each image is kept as COLMAP's extraction reads it (its grey,
     shrunk to the read size) for every candidate of ``tune``'s sample that
@@ -337,33 +337,53 @@ class ReadCache:
     read the same files, and on large photographs the read and its shrink
     cost more than the features in the window (on copr's 4272 px images
     read at 1,600 px, 0.65 s against 0.1 to 0.3 s an image).  Only shrunk
-    reads are kept (:func:`read_grey`)."""
+    reads are kept: read at its own size an image decodes in milliseconds
+    and its grey takes more room than the file.  ``read_seconds`` and
+    ``kept_seconds`` add up what this extraction's reads took and what
+    the kept ones it used had taken when made (``tune``'s estimate of the
+    full run counts both)."""
 
     folder: Path
     digests: dict[str, str]
+    read_seconds: float = 0.0
+    kept_seconds: float = 0.0
 
     def file(self, name: str, max_image_size: int) -> Path:
         key = fingerprint(["grey", GREY_VERSION, pycolmap.__version__, self.digests[name], max_image_size])
         return self.folder / f"grey-{key}.npz"
 
+    def read(self, path: Path, name: str, max_image_size: int) -> tuple[np.ndarray, int, int]:
+        """:func:`read_grey` of ``path`` (the file of ``name``), from the
+        kept copy where a whole, matching one is (its SHA-256 and shape
+        checked: a damaged one is read again), else read and, where
+        shrunk, kept (a copy that cannot be written is not kept)."""
+        kept = self.file(name, max_image_size)
+        got = load_arrays(kept, ("grey", "size", "seconds"))
+        if got is not None:
+            grey, size, secs = got["grey"], got["size"], got["seconds"]
+            if (grey.dtype == np.uint8 and grey.ndim == 2 and size.dtype.kind in "iu" and size.shape == (2,)
+                    and int(size.min()) > 0 and secs.dtype.kind == "f" and secs.shape == ()):
+                w, h = int(size[0]), int(size[1])
+                if grey.shape == _read_shape(w, h, max_image_size):
+                    self.kept_seconds += max(0.0, float(secs))
+                    return grey, w, h
+        t = time.perf_counter()
+        grey, w, h = read_grey(path, max_image_size)
+        took = time.perf_counter() - t
+        self.read_seconds += took
+        if grey.shape != (h, w):
+            try:
+                save_arrays(kept, grey=grey, size=np.array([w, h], np.int64), seconds=np.float64(took))
+            except OSError:
+                pass
+        return grey, w, h
 
-def read_grey(path: Path, max_image_size: int, cached: Path | None = None) -> tuple[np.ndarray, int, int]:
+
+def read_grey(path: Path, max_image_size: int) -> tuple[np.ndarray, int, int]:
     """An image as COLMAP's extraction reads it: 8-bit grey by COLMAP's
     own reader, shrunk by its own ``Bitmap.rescale`` where its longest
     side is above ``max_image_size``; and the image's own width and
-    height.  With ``cached`` (a :meth:`ReadCache.file`), taken from there
-    where a whole, matching copy is, else read and, where it was shrunk,
-    kept there (read at its own size, its decoding costs little and its
-    grey takes more room than the file; a copy that cannot be written is
-    not kept: the read is what counts)."""
-    if cached is not None:
-        got = load_arrays(cached, ("grey", "size"))
-        if got is not None:
-            grey, size = got["grey"], got["size"]
-            if grey.dtype == np.uint8 and grey.ndim == 2 and size.shape == (2,) and int(size.min()) > 0:
-                w, h = int(size[0]), int(size[1])
-                if grey.shape == _read_shape(w, h, max_image_size):
-                    return grey, w, h
+    height."""
     bitmap = pycolmap.Bitmap.read(str(path), False)
     if bitmap is None:
         raise ValueError(f"{path}: COLMAP cannot read it")
@@ -371,13 +391,7 @@ def read_grey(path: Path, max_image_size: int, cached: Path | None = None) -> tu
     gh, gw = _read_shape(w, h, max_image_size)
     if (gh, gw) != (h, w):  # as COLMAP's reader shrinks it
         bitmap.rescale(gw, gh)
-    grey = np.asarray(bitmap.to_array())
-    if cached is not None and (gh, gw) != (h, w):
-        try:
-            save_arrays(cached, grey=grey, size=np.array([w, h], np.int64))
-        except OSError:
-            pass
-    return grey, w, h
+    return np.asarray(bitmap.to_array()), w, h
 
 
 def _read_shape(w: int, h: int, max_image_size: int) -> tuple[int, int]:
@@ -388,7 +402,8 @@ def _read_shape(w: int, h: int, max_image_size: int) -> tuple[int, int]:
     return max(1, round(h * s)), max(1, round(w * s))
 
 
-def extract_window(path: Path, opts: SfmOptions, cached: Path | None = None) -> tuple[np.ndarray, np.ndarray]:
+def extract_window(path: Path, opts: SfmOptions, reads: ReadCache | None = None,
+                   name: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """COLMAP's SIFT features of the centred window of an image that keeps
     ``opts.window`` of its width and height: the image read and shrunk as
     COLMAP's extraction reads it (its grey, to ``max_image_size``), COLMAP's
@@ -398,7 +413,8 @@ def extract_window(path: Path, opts: SfmOptions, cached: Path | None = None) -> 
     own pixels, so the camera is the whole image's.  On the whole image
     (``window`` 1) it gives exactly what ``extract_features`` stores (tested).
     Keypoints N x 6 (COLMAP's affine form), descriptors N x 128 bytes."""
-    grey, w, h = read_grey(path, opts.max_image_size, cached)
+    grey, w, h = (read_grey(path, opts.max_image_size) if reads is None
+                  else reads.read(path, name or path.name, opts.max_image_size))
     opts = opts.resolved(max(w, h))
     sx, sy = w / grey.shape[1], h / grey.shape[0]
     gh, gw = grey.shape
