@@ -18,7 +18,6 @@ import pycolmap
 from ..geo.service import Control, GeoOptions
 from ..io.images import RAW_SUFFIXES, list_images
 from ..sfm import reconstruct as R
-from ..sfm.workspace import own_folder
 from ..text import printable
 from .options import ExperimentError, ExperimentOptions, VariantSpec
 from .workspace import Workspace
@@ -153,8 +152,8 @@ class StageContext:
         """Where OpenCV's detections of the images, and the reads of
         ``tune``'s sample images, are kept for every variant and run of the
         workspace (the one around a tune's sample); refused where it is a
-        symbolic link (:func:`~tiepoint.sfm.workspace.own_folder`)."""
-        return own_folder((self.inside or self.ws.root) / "features")
+        symbolic link (:attr:`Workspace.features`)."""
+        return (self.ws if self.inside is None else Workspace(self.inside)).features
 
     def sfm(self, spec: VariantSpec) -> R.SfmOptions:
         return replace(self.opts.sfm, peak_threshold=spec.peak_threshold, **spec.detector)

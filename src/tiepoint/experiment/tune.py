@@ -62,7 +62,6 @@ from ..runtime import pool_size, process_pool
 from ..sfm import pairs as P
 from ..sfm import reconstruct as R
 from ..sfm.ledger import StageError, is_time, recorded_seconds
-from ..sfm.workspace import own_folder
 from . import look
 from . import stages as S
 from .compare import Experiment, check_cameras
@@ -598,7 +597,7 @@ def _tune(images: Path, ws: Workspace, opts: TuneOptions, log: Callable[[str], N
     with ws.lock(), SampleRuns(images, ws, opts, log) as runs:  # its processes start while the sample is chosen
         ws.claim()
         # where the sample's reads are kept: a link refused before any work, a killed run's half files removed
-        remove_stale_parts(own_folder(ws.root / "features"))
+        remove_stale_parts(ws.features)
         probe = StageContext.open(images, ws.tune, ExperimentOptions(methods=[], thresholds=[], sfm=opts.sfm), log)
         before = _earlier_answer(ws)
         # tune.json is the answer of the last tune that finished: not of this one until it does

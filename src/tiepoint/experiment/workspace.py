@@ -98,6 +98,12 @@ class Workspace(Ledger):
         return self.root / "digests.json"
 
     @property
+    def features(self) -> Path:
+        """OpenCV's detections and the reads of ``tune``'s sample images, by
+        content (caches); refused where it is a symbolic link."""
+        return own_folder(self.root / "features")
+
+    @property
     def vocab_tree(self) -> Path:
         return self.root / "vocab-tree.bin"
 

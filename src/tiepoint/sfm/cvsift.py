@@ -170,10 +170,6 @@ def _try_lock(path: Path) -> int | None:
         return None
 
 
-def _cached(path: Path) -> Detection | None:
-    return Detection.load(path)  # a damaged cache file costs a detection
-
-
 def detections(image_dir: Path, names: list[str], cache: Path, keys: dict[str, str], max_image_size: int,
                lowest_peak: float, max_features: int, threads: int = 1,
                progress: Callable[[int, int, float], None] | None = None) -> dict[str, Detection]:
@@ -194,14 +190,14 @@ def detections(image_dir: Path, names: list[str], cache: Path, keys: dict[str, s
 
     def one(name: str) -> Detection | None:
         path = cache / f"{keys[name]}.npz"
-        det = _cached(path)
+        det = Detection.load(path)  # None where missing or damaged: a damaged file costs a detection
         if det is not None:
             return det
         fd = _try_lock(cache / f".{keys[name]}.lock")
         if fd is None:
             return None  # another process detects it
         try:
-            det = _cached(path)  # it may have finished it just before
+            det = Detection.load(path)  # it may have finished it just before
             if det is None:
                 det = detect(image_dir / name, max_image_size, lowest_peak, max_features)
                 det.save(path)
