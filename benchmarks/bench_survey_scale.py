@@ -3,7 +3,7 @@ image, today's settings against faster ones, in the same run (docs/scale.md).
 
     python benchmarks/bench_survey_scale.py SURVEY WORKDIR [--sizes 165] [--configs today,fast]
         [--methods clahe --thresholds 0.002] [--mapper global] [--matcher spatial] [--jobs 2] [--threads 1] [--repeats 1]
-        [--subset first|block] [--truth MODEL] [--base today]
+        [--subset first|block] [--truth MODEL] [--gcp gcp_list.txt] [--base today]
 
 SURVEY is a folder of GPS-tagged images (the bright renders of ``tiepoint
 demo WS --images 400 --image-size 2000x1500 --render-only``, or a real
@@ -103,7 +103,8 @@ def run(images: Path, names: list[str], ws: Path, sfm: SfmOptions, a, schedule: 
     thresholds = [float(t) for t in a.thresholds.split(",") if t]
     opts = ExperimentOptions(methods=[m for m in a.methods.split(",") if m], thresholds=thresholds, jobs=a.jobs,
                              repeats=a.repeats,
-                             names=names, quality=False, georeference=False, sfm=sfm, reference_model=a.truth)
+                             names=names, quality=False, georeference=a.gcp is not None, gcp=a.gcp, sfm=sfm,
+                             reference_model=a.truth)
     t = time.perf_counter()
     exp = Experiment(images, ws, opts, log=lambda m: None)
     exp.schedule = schedule
@@ -113,7 +114,9 @@ def run(images: Path, names: list[str], ws: Path, sfm: SfmOptions, a, schedule: 
             "per_variant": variant_seconds(ws),
             "variants": {v["name"]: {"registered": v["registered"], "points3D": v["points3D"], "images": v["images"],
                                      "keypoints": v["keypoints"], "pairs": v["verified_pairs"],
-                                     **({"pose": v["pose"]} if v.get("pose") else {})}
+                                     **({"pose": v["pose"]} if v.get("pose") else {}),
+                                     **({"accuracy": {k: v["accuracy"].get(k) for k in ("rmse_xy", "rmse_z")}}
+                                        if v.get("accuracy") else {})}
                          for v in doc["variants"]}}
 
 
@@ -139,6 +142,8 @@ def main(argv: list[str]) -> None:
     ap.add_argument("--base", default="today", choices=sorted(CONFIGS),
                     help="the configuration the ratios are against (run it first in the same call)")
     ap.add_argument("--truth", type=Path, default=None, help="a COLMAP model of the true cameras: pose errors")
+    ap.add_argument("--gcp", type=Path, default=None,
+                    help="an OpenDroneMap gcp_list.txt: every variant georeferenced, check point RMSE in every row")
     add_camera_model(ap)
     a = ap.parse_args(argv)
     pycolmap.logging.minloglevel = 2
@@ -174,9 +179,13 @@ def main(argv: list[str]) -> None:
 
 
 def posed(v: dict) -> str:
-    """`` (0.03 m, 0.02 deg)``: the median camera position and rotation errors, where measured."""
-    p = v.get("pose")
-    return f" ({p['position_median']:.3g} m, {p['rotation_median_deg']:.2g} deg)" if p else ""
+    """`` (0.03 m, 0.02 deg)``: the median camera position and rotation errors, and `` (check XY 0.123 m, Z
+    0.456 m)``: the check point RMSE, where measured."""
+    p, acc = v.get("pose"), v.get("accuracy") or {}
+    out = f" ({p['position_median']:.3g} m, {p['rotation_median_deg']:.2g} deg)" if p else ""
+    if acc.get("rmse_xy") is not None:
+        out += f" (check XY {acc['rmse_xy']:.3f} m, Z {acc['rmse_z']:.3f} m)"
+    return out
 
 
 if __name__ == "__main__":

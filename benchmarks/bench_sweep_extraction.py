@@ -23,7 +23,6 @@ from pathlib import Path
 
 from tiepoint.experiment.options import DEFAULT_SWEEP as SWEEP  # tiepoint first: it loads zlib before pycolmap
 from tiepoint.sfm import cvsift
-from tiepoint.io.images import long_side
 from tiepoint.sfm import reconstruct as R
 
 import pycolmap  # noqa: E402
@@ -46,10 +45,9 @@ def main(argv: list[str]) -> None:
     if not names:
         ap.error(f"{src}: no .jpg, .jpeg, .png or .tif images")
     cap = R.SfmOptions().max_features  # COLMAP's and OpenCV's alike
-    side = min(long_side(src, names) or a.max_image_size, a.max_image_size)  # as the images are read
     with tempfile.TemporaryDirectory() as tmp:
         def colmap(t: float) -> float:
-            o = R.SfmOptions(peak_threshold=t, max_image_size=a.max_image_size).resolved(side)
+            o = R.SfmOptions(peak_threshold=t, max_image_size=a.max_image_size).resolved()
             t0 = time.perf_counter()
             R.extract(Path(tmp) / f"c{t}-{time.perf_counter_ns()}.db", src, names, o)
             return (time.perf_counter() - t0) / len(names)

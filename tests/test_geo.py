@@ -173,6 +173,74 @@ def test_untriangulated_targets_are_listed_with_reasons(bright_model, survey):
     assert math.isnan(acc["rmse_xy"])
 
 
+def _nadir_orthophoto(rec, image_dir, dsm, grid, res):
+    """The orthophoto by its definition, for the test below: every cell
+    projected into every registered image in turn (no footprint windows, no
+    cell skipped), kept from the first view that sees it most nadir, its
+    colour sampled bilinearly from that image."""
+    import cv2
+
+    from tiepoint.io.images import read_image
+
+    x0, ytop, _ = grid
+    h, w = dsm.shape
+    z = dsm.astype(np.float64)
+    xs, ys = x0 + (np.arange(w) + 0.5) * res, ytop - (np.arange(h) + 0.5) * res
+    gx, gy = np.meshgrid(xs, ys)
+    origin = np.array([xs.mean(), ys.mean(), float(np.median(z))])
+    p = np.c_[gx.ravel() - origin[0], gy.ravel() - origin[1], z.ravel() - origin[2]]
+    best, pick, at = np.full(len(p), -1.0), np.full(len(p), -1), np.zeros((len(p), 2), np.float32)
+    images = [rec.image(i) for i in sorted(rec.reg_image_ids())]
+    for k, im in enumerate(images):
+        m, cam = np.asarray(im.cam_from_world().matrix(), float), rec.camera(im.camera_id)
+        t = m[:, :3] @ origin + m[:, 3]
+        pc = np.stack([m[r, 0] * p[:, 0] + m[r, 1] * p[:, 1] + m[r, 2] * p[:, 2] + t[r] for r in range(3)], 1)
+        uv = np.full((len(p), 2), -1.0)
+        front = pc[:, 2] > 1e-9
+        uv[front] = cam.img_from_cam(pc[front], False)
+        seen = front & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height - 1)
+        ray = np.asarray(im.projection_center(), float) - origin - p
+        rx, ry, rz = ray[:, 0], ray[:, 1], ray[:, 2]
+        cos = rz / np.maximum(np.sqrt(rx * rx + ry * ry + rz * rz), 1e-12)
+        win = seen & (cos > best)
+        best[win], pick[win], at[win] = cos[win], k, uv[win]
+    out = np.zeros((len(p), 4), np.uint8)
+    for k, im in enumerate(images):
+        sel = np.flatnonzero(pick == k)
+        if len(sel):
+            pix = np.ascontiguousarray(read_image(image_dir / im.name).pixels[..., :3])
+            out[sel, :3] = cv2.remap(pix, at[sel, None, 0], at[sel, None, 1], cv2.INTER_LINEAR).reshape(-1, 3)
+            out[sel, 3] = 255
+    return out.reshape(h, w, 4)
+
+
+@pytest.mark.slow
+def test_the_orthophoto_takes_each_cell_from_its_most_nadir_view(bright_model, survey):
+    """The orthophoto, pixel for pixel, against its definition worked out
+    cell by cell over every image (:func:`_nadir_orthophoto`): the
+    footprint windows and the cells skipped because an earlier view saw
+    them more nadir change the work, not one pixel."""
+    from tiepoint.geo.raster import orthophoto
+
+    g = parse_gcp(survey.root / "gcp_list.txt")
+    control, check = split_targets(g.targets)
+    _, geo = georeference(bright_model, g, control, check)
+    xyz = np.array([p.xyz for p in geo.points3D.values()], float)
+    dsm, grid = dsm_from_points(xyz)
+    ortho, (ox, oy, res) = orthophoto(geo, survey.bright, dsm, grid, grid[2] / 4, max_side=300)
+    assert (ox, oy) == grid[:2] and max(ortho.shape[:2]) <= 301 and 0.5 < (ortho[..., 3] > 0).mean()
+    h, w = ortho.shape[:2]
+    filled = cv2_resize(fill_holes(dsm), w, h)
+    want = _nadir_orthophoto(geo, survey.bright, filled, grid, res)
+    assert np.array_equal(ortho, want), f"{(ortho != want).any(2).sum()} of {h * w} pixels differ"
+
+
+def cv2_resize(a, w, h):
+    import cv2
+
+    return cv2.resize(a, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
 @pytest.mark.slow
 def test_dsm_matches_terrain_and_orthophoto_lands_on_the_ground(bright_model, survey, tmp_path):
     import rasterio

@@ -206,28 +206,85 @@ def test_registration_in_a_sample_is_counted_per_patch():
     assert patch_registration([_seeing(["a", "b", "c", "d"], 3)], patches) == (set(), 0, 0)  # degenerate: nothing
 
 
-def test_the_first_octave_follows_the_size_the_images_are_read_at():
-    """Issue 29: COLMAP's doubled first octave costs 6.8 times the time at
-    2,000 px for the same capped features; it stays below 1,000 px."""
-    from tiepoint.sfm.reconstruct import OCTAVE_ZERO_FROM, SfmOptions
-
-    assert OCTAVE_ZERO_FROM == 1000
-    auto = SfmOptions()
-    assert auto.first_octave is None
-    assert [auto.octave_for(s) for s in (500, 640, 999, 1000, 4272, None)] == [-1, -1, -1, 0, 0, -1]
-    assert SfmOptions(max_image_size=800).octave_for(4272) == -1  # read at 800 px: copr's validations unchanged
-    assert SfmOptions(first_octave=-1).octave_for(4272) == -1  # said: kept
-    assert SfmOptions(first_octave=0).octave_for(500) == 0
-    assert SfmOptions(extractor="opencv").octave_for(4272) == -1  # OpenCV's SIFT always doubles
-    # the default below the size is the old -1 in the stage's fingerprint: workspaces made before resume
+def test_the_first_octave_is_colmaps_unless_asked():
+    """COLMAP's doubled first octave (-1) by default at every size; 0 where
+    asked.  The default is the old -1 in the stage's fingerprint, so
+    workspaces made with it resume."""
     from dataclasses import replace
 
-    resolved = replace(auto, first_octave=auto.octave_for(500))  # as the extract stage resolves it
-    assert resolved.fields("extract") == SfmOptions(first_octave=-1).fields("extract")
-    assert "first_octave" not in resolved.fields("extract")
+    from tiepoint.sfm.reconstruct import SfmOptions
+
+    auto = SfmOptions()
+    assert auto.first_octave is None and auto.resolved().first_octave == -1
+    assert SfmOptions(max_image_size=4272).resolved().first_octave == -1
+    assert SfmOptions(first_octave=0).resolved().first_octave == 0
+    assert SfmOptions(first_octave=-1).resolved() == SfmOptions(first_octave=-1)
+    assert auto.resolved().fields("extract") == SfmOptions(first_octave=-1).fields("extract")
+    assert "first_octave" not in auto.resolved().fields("extract")
     assert "first_octave" in SfmOptions(first_octave=0).fields("extract")
+    assert replace(auto, first_octave=0).fields("extract") != auto.resolved().fields("extract")
     with pytest.raises(ValueError, match="first octave"):
         SfmOptions(first_octave=2)
+
+
+@pytest.mark.parametrize("side,saved_by_then,octave", [(1200, True, 0), (640, True, -1), (1200, False, None)])
+def test_a_workspace_saved_with_the_size_rule_reads_back_the_octave_it_was_extracted_at(tmp_path, side,
+                                                                                        saved_by_then, octave):
+    """A workspace saved from 23 to 24 December (its options name
+    ``octave_side``; failed before with a TypeError, "not a readable
+    experiment record") reopens, for ``dense``, with the
+    first octave its features were extracted at: 0 from 1,000 px, -1 below,
+    so they are reused, not extracted again; one saved before or after
+    reads the first octave it names (unset: -1)."""
+    import json
+
+    import cv2
+
+    from tiepoint.experiment.compare import Experiment
+    from tiepoint.experiment.options import ExperimentOptions
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for k in range(2):
+        cv2.imwrite(str(photos / f"p{k}.jpg"), np.full((side * 2 // 3, side, 3), 90 + k, np.uint8))
+    ws = tmp_path / "ws"
+    ws.mkdir()
+    options = ExperimentOptions().todict()
+    assert "octave_side" not in options
+    if saved_by_then:
+        options["octave_side"] = None
+    (ws / "experiment.json").write_text(json.dumps({"images": str(photos), "options": options, "command": "c"},
+                                                   default=str))
+    exp, command = Experiment.reopen(ws)
+    assert command == "c" and exp.opts.sfm.first_octave == octave
+    assert exp.opts.sfm.resolved().first_octave == (-1 if octave is None else octave)
+
+
+def test_a_real_photograph_read_at_1600_px_keeps_the_doubled_octaves_features(shared, tmp_path):
+    """Found on real surveys (issue 29): the default of 23 December, the
+    first octave 0 from 1,000 px, chosen on renders whose texture fills the
+    feature cap either way, found half the features on brighton's DJI
+    photographs at 1,600 x 900 (5,304 against 11,190 per image) and half
+    the 3D points.  The default extraction is COLMAP's doubled octave's,
+    feature for feature (failed before the fix)."""
+    from tiepoint.sfm.reconstruct import SfmOptions, extract, feature_stats
+
+    folder = shared("brighton", "images")
+    name = sorted(p.name for p in folder.iterdir() if p.suffix.lower() in (".jpg", ".jpeg"))[0]
+    got = {}
+    for label, opts in (("default", SfmOptions()), ("-1", SfmOptions(first_octave=-1)),
+                        ("0", SfmOptions(first_octave=0))):
+        db = tmp_path / f"{label}.db"
+        extract(db, folder, [name], opts)
+        d = pycolmap.Database.open(db)
+        try:
+            im = d.read_all_images()[0]
+            got[label] = np.asarray(d.read_keypoints(im.image_id))
+        finally:
+            d.close()
+        assert feature_stats(db).keypoints_per_image[name] == len(got[label])
+    assert np.array_equal(got["default"], got["-1"])
+    assert len(got["0"]) < 0.75 * len(got["-1"])  # what the old default gave: the reason it is not one
 
 
 def test_an_images_features_do_not_depend_on_the_threads_that_extract_the_set(tmp_path):

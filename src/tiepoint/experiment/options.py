@@ -74,14 +74,12 @@ class ExperimentOptions:
     georeference: bool = True  # to the control points, or else to the images' EXIF GPS where they have it
     #: tune's sample: its patches of overlapping images, registration is counted per patch (what the log says)
     patches: list[list[str]] | None = None
-    #: the longest image side the first octave is chosen by where it is automatic (None: the images read;
-    #: tune's sample: the whole set's, so that the sample starts SIFT where the full run will)
-    octave_side: int | None = None
 
     @classmethod
     def fromdict(cls, d: dict[str, Any]) -> "ExperimentOptions":
         """The inverse of :meth:`todict` (an ``experiment.json``'s options)."""
         d = dict(d)
+        d.pop("octave_side", None)  # saved from 23 to 24 December 2026 (Experiment.reopen reads what it meant)
         # options saved before the global mapper's track limit existed were mapped on every track
         d["sfm"] = R.SfmOptions(**{"global_tracks": 0, **d["sfm"]})
         if d.get("dense"):

@@ -44,7 +44,7 @@ import pycolmap
 from .. import __version__
 from ..io.colmap_arrays import load_points, ply_counts
 from ..io.files import fingerprint
-from ..io.images import ImageError, long_side, read_image
+from ..io.images import ImageError, read_image
 from ..metrics import metrics
 from ..sfm import reconstruct as R
 from ..sfm.ledger import StageError, StageRun, listing, run_stage
@@ -126,8 +126,7 @@ def extract(ctx: StageContext, spec: VariantSpec, seed: None = None, deps: Deps 
     v = ctx.ws.variant(spec.name)
     image_dir, names = ctx.image_dir(spec), ctx.names_of(spec)
     sfm = ctx.sfm(spec)
-    if sfm.first_octave is None:  # the default: by the size the images are read at
-        sfm = sfm.resolved(ctx.opts.octave_side or long_side(image_dir, names))
+    sfm = sfm.resolved()  # the first octave as COLMAP's extraction will take it (its fingerprint)
     listed = listing(image_dir, names, ctx.ws.digests)
     # the images by their content only, so a moved workspace or a survey copied again resumes
     key = fingerprint(["extract", pycolmap.__version__, listed, sfm.fields("extract")])

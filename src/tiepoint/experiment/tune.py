@@ -175,9 +175,8 @@ def _unique(cands: list[Candidate]) -> list[Candidate]:
 DSP = (("dsp", True),)
 #: from this size (longest side, px, as the full run reads the images) the refine round also tries the leader
 #: read at half size: the detector study (docs/tune.md) found it lost 15 to 45 % of the points on night sets read
-#: at 500 to 640 px, and won on one read at 1,536 px (issue 26).  The first octave 0, which won there too, is
-#: the default from that size (:data:`~tiepoint.sfm.reconstruct.OCTAVE_ZERO_FROM`)
-LARGE = R.OCTAVE_ZERO_FROM
+#: at 500 to 640 px, and won on one read at 1,536 px (issue 26)
+LARGE = 1000
 
 
 def second_round(ranked: list[dict[str, Any]], have: list[Candidate], base: float) -> list[Candidate]:
@@ -536,7 +535,7 @@ def draw_sample(probe: StageContext, ws: Workspace, opts: TuneOptions, log: Call
         if len(positions) != len(names) and not frames:
             neighbours = look.neighbours(ws, images, names, opts.sfm, max(opts.patch, 10), log)
     sample = choose_sample(names, size, opts.patch, positions, neighbours, frames)
-    side = long_side(images, names)  # the set's: what the full run reads, and starts SIFT by
+    side = long_side(images, names)  # the set's: what the full run reads
     px = min(opts.image_size, side) if opts.image_size and side else (
         opts.image_size or sample_image_size(opts.sfm.max_image_size, side))
     pairs_file = ws.pairs(f"tune-{fingerprint(sample.pairs)}")
@@ -604,7 +603,7 @@ def _tune(images: Path, ws: Workspace, opts: TuneOptions, log: Callable[[str], N
         ws.tune_json.unlink(missing_ok=True)
         drawn = draw_sample(probe, ws, opts, log)
         runs.use(replace(opts, sfm=replace(opts.sfm, max_image_size=drawn.px, window=opts.window)), drawn.sample,
-                 drawn.pairs_file, drawn.side)
+                 drawn.pairs_file)
         ranked, rounds = _rounds(runs, opts, drawn.sample, sample_image_size(opts.sfm.max_image_size, drawn.side))
         warning = near_limit(ranked, round(opts.sfm.max_features * opts.window ** 2))
         if warning:
@@ -700,13 +699,12 @@ class SampleRuns:
         """Stage seconds of the candidates' runs on the sample (as recorded where resumed)."""
         return {"sample": sum(self.done.values())}
 
-    def use(self, opts: TuneOptions, sample: Sample, pairs_file: Path, side: int | None = None) -> None:
-        """The sample, its pairs and the options its runs take (SIFT's first
-        octave chosen by the set's longest ``side``, as the full run's)."""
+    def use(self, opts: TuneOptions, sample: Sample, pairs_file: Path) -> None:
+        """The sample, its pairs and the options its runs take."""
         self.opts, self.sample, self.pairs_file = opts, sample, pairs_file
         eo = ExperimentOptions(names=sample.images, pairs=pairs_file, patches=sample.patches, quality=False,
                                georeference=False, jobs=1, jpeg_quality=opts.jpeg_quality, sfm=opts.sfm, methods=[],
-                               thresholds=[], octave_side=side)
+                               thresholds=[])
         self.ctx = StageContext.open(self.images, self.ws.tune, eo, self.log, inside=self.ws.root)
 
     def _work(self, c: Candidate) -> tuple:

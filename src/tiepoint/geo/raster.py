@@ -141,22 +141,29 @@ def orthophoto(rec: pycolmap.Reconstruction, image_dir: Path, dsm: np.ndarray, g
             continue
         r0, r1, c0, c1 = win
         px, py, pz = px2[r0:r1, c0:c1].ravel(), py2[r0:r1, c0:c1].ravel(), pz2[r0:r1, c0:c1].ravel()
+        rx, ry, rz = c[0] - px, c[1] - py, c[2] - pz
+        cos = rz / np.maximum(np.sqrt(rx * rx + ry * ry + rz * rz), 1e-12)
+        # only a cell this view sees more nadir than the best so far can change: project those alone (the
+        # same cells, values and order as projecting every cell of the window, for less work)
+        cand = np.flatnonzero(cos > best_cos[r0:r1, c0:c1].ravel())
+        if not cand.size:
+            continue
+        qx, qy, qz = px[cand], py[cand], pz[cand]
         t_local = m[:, :3] @ origin + m[:, 3]  # cam_from_world applied to world = local + origin
-        pc = np.empty((px.size, 3))
+        pc = np.empty((cand.size, 3))
         for r in range(3):  # column by column: a skinny matmul is slow with some BLAS builds
-            pc[:, r] = m[r, 0] * px + m[r, 1] * py + m[r, 2] * pz + t_local[r]
+            pc[:, r] = m[r, 0] * qx + m[r, 1] * qy + m[r, 2] * qz + t_local[r]
         front = pc[:, 2] > 1e-9
-        uv = np.full((px.size, 2), -1.0)
+        uv = np.full((cand.size, 2), -1.0)
         if front.any():
             uv[front] = cam.img_from_cam(pc[front], False)
         inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height - 1)
-        rx, ry, rz = c[0] - px, c[1] - py, c[2] - pz
-        cos = rz / np.maximum(np.sqrt(rx * rx + ry * ry + rz * rz), 1e-12)
-        better = inside & (cos > best_cos[r0:r1, c0:c1].ravel())
+        better = np.zeros(px.size, bool)
+        better[cand[inside]] = True
         sel = better.reshape(r1 - r0, c1 - c0)  # the same cells in the window (views: written in place)
         best_cos[r0:r1, c0:c1][sel] = cos[better]
         best_img[r0:r1, c0:c1][sel] = k
-        best_uv[r0:r1, c0:c1][sel] = uv[better]
+        best_uv[r0:r1, c0:c1][sel] = uv[inside]
     best_img = best_img.reshape(-1)
     best_uv = best_uv.reshape(-1, 2)
     out = np.zeros((n, 4), np.uint8)

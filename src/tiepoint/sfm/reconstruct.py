@@ -48,12 +48,6 @@ GLOBAL_FROM = 200
 GLOBAL_TRACKS = 1000
 
 
-#: the longest side (px, as the images are read) from which SIFT starts at the image's own size by default
-#: (first octave 0): at 2,000 px COLMAP's doubling costs 6.8 times the time for the same capped features
-#: (docs/scale.md); below, the doubled octave finds the small features a small image needs
-OCTAVE_ZERO_FROM = 1000
-
-
 @dataclass
 class SfmOptions:
     """What a photogrammetrist sets for one reconstruction.
@@ -106,9 +100,9 @@ class SfmOptions:
                                   "alike far apart in time", off="--no-loop-detection")
     #: SIFT's first octave: COLMAP's -1 doubles the image before the pyramid (four times the pixels); 0 starts at
     #: the image's own size
-    first_octave: int | None = option(None, "SIFT's first octave: -1 (COLMAP's) doubles the image before the "
-                                      "pyramid, 0 starts at its own size (a quarter of the pixels); default: -1 for "
-                                      f"images read below {OCTAVE_ZERO_FROM:,} px, 0 from there (docs/scale.md)",
+    first_octave: int | None = option(None, "SIFT's first octave: -1 (COLMAP's, the default) doubles the image "
+                                      "before the pyramid, 0 starts at its own size (a quarter of the pixels: "
+                                      "faster, and on real photographs fewer points; docs/scale.md)",
                                       kind=int, valid=Range(-1, 1))
     #: DSP-SIFT: descriptors pooled over several scales (COLMAP's ``domain_size_pooling``)
     dsp: bool = option(False, "DSP-SIFT: descriptors pooled over several scales (COLMAP's domain_size_pooling; "
@@ -153,21 +147,15 @@ class SfmOptions:
     def todict(self) -> dict[str, Any]:
         return asdict(self)
 
-    def octave_for(self, side: int | None) -> int:
-        """The first octave of images whose longest side is ``side`` (None:
-        not known): the one set, else -1 below :data:`OCTAVE_ZERO_FROM` px
-        as read (the smaller of ``side`` and ``max_image_size``) and 0 from
-        there; OpenCV's SIFT always starts at -1."""
-        if self.first_octave is not None:
-            return self.first_octave
-        if self.extractor == "opencv" or side is None:
-            return -1
-        return 0 if min(side, self.max_image_size) >= OCTAVE_ZERO_FROM else -1
-
-    def resolved(self, side: int | None) -> "SfmOptions":
-        """These options with the first octave of images whose longest
-        side is ``side`` (:meth:`octave_for`); themselves where it is set."""
-        return self if self.first_octave is not None else replace(self, first_octave=self.octave_for(side))
+    def resolved(self) -> "SfmOptions":
+        """These options with the first octave set: the one given, else
+        COLMAP's -1.  From 23 to 24 December 2026 the default was 0 for
+        images read at 1,000 px or more, chosen on rendered surveys whose
+        texture fills the feature cap at either octave; on real photographs
+        it lost a third to a half of the points (copr at 2,000 px, the
+        original: 39,520 against 61,036; brighton at 1,600 x 900: 3,104
+        against 6,520; docs/scale.md), so it is asked for, not assumed."""
+        return self if self.first_octave is not None else replace(self, first_octave=-1)
 
     #: the options each stage's result depends on (its fingerprint fields)
     STAGE_FIELDS = {
@@ -249,10 +237,7 @@ def extract(database: Path, image_dir: Path, names: list[str], opts: SfmOptions,
     1, ``tune``'s sample) read each image through ``reads`` where given
     (:class:`ReadCache`)."""
     database = Path(database)
-    if opts.first_octave is None:
-        from ..io.images import long_side
-
-        opts = opts.resolved(long_side(image_dir, names))
+    opts = opts.resolved()
     database.parent.mkdir(parents=True, exist_ok=True)
     part = database.with_name(database.stem + ".part" + database.suffix)
     for stale in (part, _renumbered(part)):  # left by a run killed while it extracted
@@ -415,7 +400,7 @@ def extract_window(path: Path, opts: SfmOptions, reads: ReadCache | None = None,
     Keypoints N x 6 (COLMAP's affine form), descriptors N x 128 bytes."""
     grey, w, h = (read_grey(path, opts.max_image_size) if reads is None
                   else reads.read(path, name or path.name, opts.max_image_size))
-    opts = opts.resolved(max(w, h))
+    opts = opts.resolved()
     sx, sy = w / grey.shape[1], h / grey.shape[0]
     gh, gw = grey.shape
     ww, wh = min(gw, max(16, round(gw * opts.window))), min(gh, max(16, round(gh * opts.window)))
