@@ -21,9 +21,11 @@ stage come from the stages' own records.  Configurations:
 * ``today``: the defaults of 22 December 2026 (COLMAP's SIFT from the first
   octave -1, 8,192 features, 20 neighbours, the global mapper on every
   track);
-* ``default``: today's defaults (the first octave by the size the images
-  are read at: 0 from 1,000 px; the global mapper on 1,000 tracks per
-  image);
+* ``default``: the defaults (COLMAP's first octave -1 since 24 December;
+  the global mapper on 1,000 tracks per image);
+* ``octave0``: the defaults with the first octave 0 (the default from 1,000
+  px on 23 and 24 December: the "default" rows of docs/scale.md measured on
+  renders, and the ``default`` rows of its real photographs, ran so);
 * ``every``: the defaults but the global mapper on every track (as until
   23 December);
 * ``fast``: the levers as given (``--fast``, JSON);
@@ -54,6 +56,7 @@ import pycolmap  # noqa: E402
 CONFIGS = {
     "today": {"first_octave": -1, "global_tracks": 0},
     "default": {},
+    "octave0": {"first_octave": 0},
     "every": {"global_tracks": 0},
     "n12": {"neighbours": 12},
     "f4096": {"max_features": 4096},
