@@ -8,8 +8,9 @@ extraction of its own detector at the highest threshold, in one call
 
 IMAGES is a folder of photographs (the 2000 x 1500 renders of ``tiepoint
 demo WS --images 400 --image-size 2000x1500 --render-only``); the first
-``--images`` in name order are extracted, one thread, COLMAP's SIFT at the
-first octave the images' size gives (0 from 1,000 px).  Prints seconds per
+``--images`` in name order are extracted, one thread, COLMAP's SIFT at its
+default first octave (-1; the rows of docs/scale.md ran on 23 December with
+the first octave 0, that day's default from 1,000 px).  Prints seconds per
 image and the ratios, one line per repetition.
 """
 

@@ -209,7 +209,9 @@ def _nadir_orthophoto(rec, image_dir, dsm, grid, res):
         sel = np.flatnonzero(pick == k)
         if len(sel):
             pix = np.ascontiguousarray(read_image(image_dir / im.name).pixels[..., :3])
-            out[sel, :3] = cv2.remap(pix, at[sel, None, 0], at[sel, None, 1], cv2.INTER_LINEAR).reshape(-1, 3)
+            for c in range(0, len(sel), 30000):  # remap wants maps under 32767 on a side
+                part = sel[c:c + 30000]
+                out[part, :3] = cv2.remap(pix, at[part, None, 0], at[part, None, 1], cv2.INTER_LINEAR).reshape(-1, 3)
             out[sel, 3] = 255
     return out.reshape(h, w, 4)
 

@@ -227,39 +227,72 @@ def test_the_first_octave_is_colmaps_unless_asked():
         SfmOptions(first_octave=2)
 
 
-@pytest.mark.parametrize("side,saved_by_then,octave", [(1200, True, 0), (640, True, -1), (1200, False, None)])
-def test_a_workspace_saved_with_the_size_rule_reads_back_the_octave_it_was_extracted_at(tmp_path, side,
-                                                                                        saved_by_then, octave):
+@pytest.mark.parametrize("saved_by_then", [True, False])
+def test_a_workspace_saved_with_the_size_rule_reads_back_the_octave_it_was_extracted_at(tmp_path, saved_by_then):
     """A workspace saved from 23 to 24 December (its options name
     ``octave_side``; failed before with a TypeError, "not a readable
-    experiment record") reopens, for ``dense``, with the
-    first octave its features were extracted at: 0 from 1,000 px, -1 below,
-    so they are reused, not extracted again; one saved before or after
-    reads the first octave it names (unset: -1)."""
+    experiment record") reopens, for ``dense``, with the first octave each
+    variant's features were extracted at, as that version chose it per
+    variant: 0 for COLMAP's SIFT on images read at 1,000 px or more, -1
+    below (a half-size candidate's 800 px too) and for OpenCV's; so they
+    are reused, not extracted again.  One saved before or after reads the
+    first octave it names (unset: -1)."""
     import json
+    from dataclasses import replace
 
     import cv2
 
     from tiepoint.experiment.compare import Experiment
     from tiepoint.experiment.options import ExperimentOptions
+    from tiepoint.experiment.stages import octave_then
 
     photos = tmp_path / "photos"
-    photos.mkdir()
-    for k in range(2):
-        cv2.imwrite(str(photos / f"p{k}.jpg"), np.full((side * 2 // 3, side, 3), 90 + k, np.uint8))
+    (photos / "sub").mkdir(parents=True)
+    for k, name in enumerate(("p0.jpg", "sub/p1.jpg")):
+        cv2.imwrite(str(photos / name), np.full((800, 1200, 3), 90 + k, np.uint8))
     ws = tmp_path / "ws"
     ws.mkdir()
     options = ExperimentOptions().todict()
-    assert "octave_side" not in options
+    assert "octave_side" not in options and options["octave_by_size"] is False
+    del options["octave_by_size"]
     if saved_by_then:
         options["octave_side"] = None
     (ws / "experiment.json").write_text(json.dumps({"images": str(photos), "options": options, "command": "c"},
                                                    default=str))
     exp, command = Experiment.reopen(ws)
-    assert command == "c" and exp.opts.sfm.first_octave == octave
-    assert exp.opts.sfm.resolved().first_octave == (-1 if octave is None else octave)
+    assert command == "c" and exp.opts.octave_by_size is saved_by_then and exp.opts.sfm.first_octave is None
+    names = ["p0.jpg", "sub/p1.jpg"]
+    sfm = exp.opts.sfm
+    assert octave_then(photos, names, sfm) == 0
+    assert octave_then(photos, names, replace(sfm, max_image_size=800)) == -1  # a half-size candidate
+    assert octave_then(photos, names, replace(sfm, extractor="opencv")) == -1
+    assert octave_then(photos, ["p0.jpg"], replace(sfm, max_image_size=1000)) == 0
+    assert octave_then(tmp_path, ["missing.jpg"], sfm) == -1  # unreadable: what that version did too
+
+    # the extract stage of the reopened experiment: the features of the octave that version chose
+    from tiepoint.experiment import stages as S
+    from tiepoint.experiment.options import VariantSpec
+    from tiepoint.sfm.reconstruct import SfmOptions, extract
+
+    rng = np.random.default_rng(3)
+    for name in names:
+        cv2.imwrite(str(photos / name), cv2.GaussianBlur(rng.integers(0, 255, (800, 1200), np.uint8), (0, 0), 3))
+    exp.opts = replace(exp.opts, sfm=replace(exp.opts.sfm, max_features=100))
+    S.extract(exp.ctx, VariantSpec("original", "original", photos))
+    want = tmp_path / f"octave-{0 if saved_by_then else -1}.db"
+    extract(want, photos, names, replace(exp.opts.sfm, first_octave=0 if saved_by_then else -1))
+    got = {}
+    for db in (exp.ws.variant("original").database, want):
+        d = pycolmap.Database.open(db)
+        try:
+            got[db] = {im.name: np.asarray(d.read_keypoints(im.image_id)) for im in d.read_all_images()}
+        finally:
+            d.close()
+    a, b = got.values()
+    assert sorted(a) == names and all(np.array_equal(a[n], b[n]) for n in names)
 
 
+@pytest.mark.slow
 def test_a_real_photograph_read_at_1600_px_keeps_the_doubled_octaves_features(shared, tmp_path):
     """Found on real surveys (issue 29): the default of 23 December, the
     first octave 0 from 1,000 px, chosen on renders whose texture fills the

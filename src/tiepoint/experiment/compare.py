@@ -58,18 +58,6 @@ VARIANT_MEMORY = 1 << 30
 MIN_FREE = 256 << 20
 
 
-def octave_then(images: Path, names: list[str], sfm: R.SfmOptions) -> int:
-    """The first octave a workspace saved from 23 to 24 December 2026 (its
-    options name ``octave_side``) was extracted at where none was given:
-    that version chose 0 for images read at 1,000 px or more and -1 below.
-    Read back so, ``dense`` on it reuses its features and
-    models instead of extracting them all again at today's default (-1)."""
-    from ..io.images import long_side
-
-    side = long_side(images, names)
-    return 0 if side is not None and min(side, sfm.max_image_size) >= 1000 else -1
-
-
 class Experiment:
     #: how a local pool of two or more processes runs the variants: ``steps``, every step as soon as the steps it
     #: needs are done (:func:`run_on_pool`); ``variants``, each variant whole in one process (until 24 December,
@@ -92,10 +80,7 @@ class Experiment:
         except (ValueError, KeyError, TypeError) as e:
             raise ExperimentError(f"{ws.experiment}: not a readable experiment record ({type(e).__name__}: {e})") \
                 from None
-        exp = cls(images, workspace, opts, log)
-        if "octave_side" in doc["options"] and opts.sfm.first_octave is None:
-            exp.opts = replace(opts, sfm=replace(opts.sfm, first_octave=octave_then(exp.images, exp.names, opts.sfm)))
-        return exp, doc.get("command", "")
+        return cls(images, workspace, opts, log), doc.get("command", "")
 
     def __init__(self, images: str | Path, workspace: str | Path, opts: ExperimentOptions,
                  log: Callable[[str], None] = default_log, inside: Path | None = None):

@@ -74,12 +74,18 @@ class ExperimentOptions:
     georeference: bool = True  # to the control points, or else to the images' EXIF GPS where they have it
     #: tune's sample: its patches of overlapping images, registration is counted per patch (what the log says)
     patches: list[list[str]] | None = None
+    #: read back from a workspace saved from 23 to 24 December 2026, whose default first octave followed the size
+    #: the images were read at (:func:`~tiepoint.experiment.stages.octave_then`), so that ``dense`` on it reuses
+    #: its features; never set otherwise
+    octave_by_size: bool = False
 
     @classmethod
     def fromdict(cls, d: dict[str, Any]) -> "ExperimentOptions":
         """The inverse of :meth:`todict` (an ``experiment.json``'s options)."""
         d = dict(d)
-        d.pop("octave_side", None)  # saved from 23 to 24 December 2026 (Experiment.reopen reads what it meant)
+        if "octave_side" in d:  # saved from 23 to 24 December 2026: the first octave followed the images' size
+            del d["octave_side"]
+            d["octave_by_size"] = True
         # options saved before the global mapper's track limit existed were mapped on every track
         d["sfm"] = R.SfmOptions(**{"global_tracks": 0, **d["sfm"]})
         if d.get("dense"):

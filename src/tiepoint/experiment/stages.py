@@ -34,7 +34,7 @@ variant's row in ``results.json``.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
@@ -44,7 +44,7 @@ import pycolmap
 from .. import __version__
 from ..io.colmap_arrays import load_points, ply_counts
 from ..io.files import fingerprint
-from ..io.images import ImageError, read_image
+from ..io.images import ImageError, long_side, read_image
 from ..metrics import metrics
 from ..sfm import reconstruct as R
 from ..sfm.ledger import StageError, StageRun, listing, run_stage
@@ -119,6 +119,19 @@ SHARED_FLOOR = 0.001
 CVSIFT_VERSION = 1  # bump when an OpenCV detection of the same image and options would change
 
 
+def octave_then(image_dir: Path, names: list[str], sfm: R.SfmOptions) -> int:
+    """The first octave a variant of a workspace saved from 23 to 24
+    December 2026 was extracted at where none was given: that version chose
+    0 for COLMAP's SIFT on images read (the smaller of their longest side
+    and the variant's ``max_image_size``) at 1,000 px or more, -1 below and
+    for OpenCV's.  Read back so (:attr:`ExperimentOptions.octave_by_size`),
+    ``dense`` on it reuses its features and models instead of extracting
+    them all again at today's default (-1)."""
+    side = long_side(image_dir, names)
+    big = side is not None and min(side, sfm.max_image_size) >= 1000
+    return 0 if big and sfm.extractor == "colmap" else -1
+
+
 def extract(ctx: StageContext, spec: VariantSpec, seed: None = None, deps: Deps | None = None) -> StageRun:
     """SIFT features of the variant's images into its database: by COLMAP,
     or by OpenCV from the detections every variant of the same images
@@ -126,6 +139,8 @@ def extract(ctx: StageContext, spec: VariantSpec, seed: None = None, deps: Deps 
     v = ctx.ws.variant(spec.name)
     image_dir, names = ctx.image_dir(spec), ctx.names_of(spec)
     sfm = ctx.sfm(spec)
+    if sfm.first_octave is None and ctx.opts.octave_by_size:
+        sfm = replace(sfm, first_octave=octave_then(image_dir, names, sfm))
     sfm = sfm.resolved()  # the first octave as COLMAP's extraction will take it (its fingerprint)
     listed = listing(image_dir, names, ctx.ws.digests)
     # the images by their content only, so a moved workspace or a survey copied again resumes
