@@ -83,10 +83,12 @@ class Detection:
         return cls(k, r, d, float(secs))
 
 
-def read_grey(path: Path, max_image_size: int) -> tuple[np.ndarray, float, float]:
-    """The image as 8-bit grey in its stored layout (the EXIF orientation
-    not applied, as COLMAP reads it), shrunk to ``max_image_size`` on its
-    longest side; and the factors from its pixels to the original's."""
+def opencv_grey(path: Path, max_image_size: int) -> tuple[np.ndarray, float, float]:
+    """The image as OpenCV's SIFT reads it (COLMAP's reader is
+    :func:`tiepoint.sfm.reconstruct.read_grey`): 8-bit grey in its stored
+    layout (the EXIF orientation not applied, as COLMAP reads it), shrunk
+    to ``max_image_size`` on its longest side; and the factors from its
+    pixels to the original's."""
     grey = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION | cv2.IMREAD_ANYDEPTH)
     if grey is None:
         raise ValueError(f"{path}: OpenCV cannot read it")
@@ -111,7 +113,7 @@ def detect(path: Path, max_image_size: int, lowest_peak: float, max_features: in
     """One image's keypoints down to ``lowest_peak`` (COLMAP's scale), the
     ``max_features`` strongest, with their descriptors."""
     t = time.perf_counter()
-    grey, sx, sy = read_grey(path, max_image_size)
+    grey, sx, sy = opencv_grey(path, max_image_size)
     floor = FLOOR * RESPONSE_PER_PEAK * lowest_peak
     sift = cv2.SIFT_create(nfeatures=0, contrastThreshold=LAYERS * floor, edgeThreshold=10, sigma=1.6)
     kps = [k for k in sift.detect(grey, None) if k.response >= floor]
