@@ -261,6 +261,17 @@ def test_a_workspace_saved_with_the_size_rule_reads_back_the_octave_it_was_extra
                                                    default=str))
     exp, command = Experiment.reopen(ws)
     assert command == "c" and exp.opts.octave_by_size is saved_by_then and exp.opts.sfm.first_octave is None
+    # the flag tampered with in the record: refused in one line, as any unreadable option is
+    from tiepoint.experiment.options import ExperimentError
+
+    tampered = json.loads((ws / "experiment.json").read_text())
+    tampered["options"].pop("octave_side", None)
+    tampered["options"]["octave_by_size"] = [1, 2]
+    (ws / "experiment.json").write_text(json.dumps(tampered))
+    with pytest.raises(ExperimentError, match="octave_by_size must be true or false"):
+        Experiment.reopen(ws)
+    (ws / "experiment.json").write_text(json.dumps({"images": str(photos), "options": options, "command": "c"},
+                                                   default=str))
     names = ["p0.jpg", "sub/p1.jpg"]
     sfm = exp.opts.sfm
     assert octave_then(photos, names, sfm) == 0

@@ -96,6 +96,8 @@ class ExperimentOptions:
         return cls(**d)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.octave_by_size, bool):  # only ever read from a record, which may be tampered with
+            raise ValueError(f"octave_by_size must be true or false, not {self.octave_by_size!r}")
         if self.repeats < 1:
             raise ValueError("repeats must be at least 1")
         if self.sfm.seed + self.repeats - 1 > 2**32 - 1:
