@@ -486,3 +486,29 @@ def test_the_estimate_counts_the_reads_and_enhancements_the_sample_shared_by_han
     st["extract"].update(reads="soon", kept_reads=float("nan"))
     (ws.tune / "variants" / "he+dsp" / "stages.json").write_text(json.dumps(st))
     assert full_estimate(ws, tuned, 10, [{"name": "he+dsp", "pipeline": "he"}], opts) == pytest.approx(95)
+
+
+def test_a_tune_resumed_with_other_jobs_keeps_the_time_of_the_run_that_computed_it():
+    """Found by the eighth stop's attack: ``tune --jobs 1`` (42 s), then
+    ``compare --auto`` (two jobs) printed "tune took 3 s" and wrote 2.9 s
+    into tune.json, because the options compared held ``jobs`` and COLMAP's
+    threads, which change the speed and not the measures.  Any option that
+    changes the result still makes it a different tune."""
+    from tiepoint.experiment.tune import _kept_time
+
+    opts = {"window": 0.5, "jobs": 1, "sfm": {"threads": 1, "peak_threshold": 0.0067}}
+    before = {"version": 7, "options": opts, "rounds": [["a"]], "sample": {"images": ["x"]},
+              "seconds": 42.3, "stage_seconds": {"sample": 30.5}}
+
+    def resumed(**changed):
+        o = {**opts, "jobs": 2, "sfm": {**opts["sfm"], "threads": 2}, **changed}
+        doc = {"version": 7, "options": o, "rounds": [["a"]], "sample": {"images": ["x"]},
+               "seconds": 2.9, "stage_seconds": {"sample": 0.1}}
+        _kept_time(doc, before, 0.0)
+        return doc
+
+    doc = resumed()
+    assert doc["seconds"] == 42.3 and doc["resume_seconds"] == 2.9 and doc["stage_seconds"] == {"sample": 30.5}
+    assert resumed(window=1.0)["seconds"] == 2.9  # another window: another tune, its own time
+    other = resumed(sfm={"threads": 2, "peak_threshold": 0.004})
+    assert other["seconds"] == 2.9 and "resumed" not in other

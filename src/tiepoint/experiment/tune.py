@@ -649,7 +649,7 @@ def _kept_time(doc: dict[str, Any], before: dict[str, Any] | None, ran: float) -
     from ..io.files import strict_json
 
     now = json.loads(json.dumps(strict_json({k: doc[k] for k in ("version", "options", "rounds", "sample")})))
-    same = before is not None and all(before.get(k) == now[k] for k in now)
+    same = before is not None and all(_result_options(before.get(k)) == _result_options(now[k]) for k in now)
     time_ = lambda v: is_time(v) and v < 1e9  # a time, not an edit
     if ran == 0.0 and same and time_(before.get("seconds")):
         doc["resume_seconds"] = doc["seconds"]
@@ -658,6 +658,19 @@ def _kept_time(doc: dict[str, Any], before: dict[str, Any] | None, ran: float) -
         if isinstance(kept, dict) and all(isinstance(k, str) and time_(v) for k, v in kept.items()):
             doc["stage_seconds"] = kept
         doc["resumed"] = True
+
+
+def _result_options(value: Any) -> Any:
+    """``value`` without the options that change how fast a tune runs and
+    not what it finds (``jobs``, COLMAP's ``threads``: the measures do not
+    depend on them), so that ``compare --auto --jobs 1`` after ``tune
+    --jobs 2`` keeps the first run's time."""
+    if not isinstance(value, dict):
+        return value
+    out = {k: v for k, v in value.items() if k != "jobs"}
+    if isinstance(out.get("sfm"), dict):
+        out["sfm"] = {k: v for k, v in out["sfm"].items() if k != "threads"}
+    return out
 
 
 class SampleRuns:
